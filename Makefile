@@ -1,0 +1,50 @@
+# Thin wrappers: every target bootstraps .venv itself when it is missing.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+# Timing runs pin BLAS/OpenMP to one thread so that cells do not fight over the two cores.
+THREADS := OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 VECLIB_MAXIMUM_THREADS=1 NUMEXPR_NUM_THREADS=1
+
+.PHONY: install test test-fast bench regress tune figures lint format clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e ".[dev]"
+	touch $(STAMP)
+
+test: $(STAMP)
+	$(THREADS) $(BIN)/python -m pytest; s=$$?; \
+	  if [ $$s -eq 5 ]; then echo "pytest collected no tests: failing" >&2; exit 1; fi; \
+	  test $$s -eq 0 || exit $$s
+	$(THREADS) $(BIN)/mpc-bench regress
+
+test-fast: $(STAMP)
+	$(THREADS) $(BIN)/python -m pytest -m "not slow"
+
+bench: $(STAMP)
+	$(THREADS) $(BIN)/mpc-bench bench --out results
+
+regress: $(STAMP)
+	$(THREADS) $(BIN)/mpc-bench regress
+
+tune: $(STAMP)
+	$(THREADS) $(BIN)/mpc-bench tune --preset default --out results/tune
+
+figures: $(STAMP)
+	$(THREADS) $(BIN)/mpc-bench plot paper --out results/figures
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+format: $(STAMP)
+	$(BIN)/ruff format .
+	$(BIN)/ruff check --fix .
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache .hypothesis
+	find . -name __pycache__ -type d -prune -exec rm -rf {} +
