@@ -1,0 +1,52 @@
+"""Controller registry, filled by guarded imports (a missing optional backend is "unavailable").
+
+``get_controller(name)`` returns the class or raises SolverNotFound with the list of names;
+``build_controller(name, settings, robot)`` checks availability and builds it.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+from ..errors import SolverNotFound
+
+#: name -> (module, class).  Modules are imported lazily so that a broken optional dependency
+#: shows as "unavailable" in `mpc-bench list` instead of an ImportError at import time.
+_REGISTRY: dict[str, tuple[str, str]] = {
+    "pmp": ("pmp", "PMPController"),
+    "ipopt": ("ipopt_", "IpoptController"),
+    "sqp": ("sqp", "SQPController"),
+    "sqp-rti": ("sqp", "SQPRTIController"),
+    "pf": ("pf", "PFController"),
+}
+
+
+def controller_names() -> list[str]:
+    return list(_REGISTRY)
+
+
+def get_controller(name: str):
+    if name not in _REGISTRY:
+        raise SolverNotFound(f"unknown controller {name!r}; choose one of: {', '.join(_REGISTRY)}")
+    module, cls = _REGISTRY[name]
+    try:
+        mod = importlib.import_module(f"{__name__}.{module}")
+    except ImportError as exc:
+        raise SolverNotFound(f"controller {name!r} is unavailable here: {exc}") from None
+    return getattr(mod, cls)
+
+
+def availability(name: str) -> tuple[bool, str]:
+    """(available, hint) without raising."""
+    try:
+        return get_controller(name).available()
+    except SolverNotFound as exc:
+        return False, str(exc)
+
+
+def build_controller(name: str, settings: dict, robot):
+    cls = get_controller(name)
+    ok, hint = cls.available()
+    if not ok:
+        raise SolverNotFound(f"controller {name!r} is unavailable: {hint}")
+    return cls(settings, robot)

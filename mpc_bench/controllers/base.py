@@ -1,0 +1,109 @@
+"""The one interface every controller implements (SPEC §5), and what a step returns.
+
+A controller is built once per run (``build_time_s`` records that), then asked for one step per
+control period: given the MPC state x_0 = (φ, θ, φ̇, θ̇) and the set point (φ_d, θ_d) it returns the
+input u_0 to apply over the next period, and, if it plans, the plan U and the predicted states.
+The simulator applies u_0 as a constant ICM acceleration for one period (eq. 9), so a controller
+that does not plan (``pf``) returns the u that moves the ICM where it wants it.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+from ..problem import Problem, desired_velocity
+from ..settings import problem_config
+
+#: statuses shared by all controllers; anything but "ok"/"max_iter" is a failed step.
+STATUSES = ("ok", "max_iter", "diverged", "failed")
+
+
+@dataclass
+class StepResult:
+    """Outcome of one controller call.  Times in s."""
+
+    u: np.ndarray  #: (2,) input applied over the next period [rad/s²]
+    status: str  #: one of STATUSES
+    iterations: int
+    cost: float  #: smoothed cost J(U) of SPEC §4 of the returned plan (nan without a plan)
+    xdot_d: np.ndarray  #: (2,) held desired velocity of this step (eq. 18-22)
+    U: np.ndarray | None = None  #: (N, 2) planned inputs
+    X: np.ndarray | None = None  #: (N+1, 4) predicted states
+    wall_time_s: float = math.nan  #: wall time of the whole call (set by Controller.step)
+    solver_time_s: float = math.nan  #: solver-internal time where the backend reports one
+    info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.status in ("ok", "max_iter")
+
+
+class Controller(ABC):
+    """Base class.  Subclasses implement :meth:`_build`, :meth:`_reset` and :meth:`_solve`."""
+
+    name: ClassVar[str]
+    description: ClassVar[str]
+    #: setting scopes this controller reads besides "problem" (for documentation and `list`)
+    scopes: ClassVar[tuple[str, ...]] = ()
+    plans: ClassVar[bool] = True
+
+    def __init__(self, settings: dict[str, Any], robot):
+        self.settings = dict(settings)
+        self.robot = robot
+        self.cfg = problem_config(self.settings)
+        # Gaps are always measured on the smoothed cost, whatever the controller descends on.
+        self.problem = Problem(self.cfg, robot.singular_points())
+        self.eval_problem = (
+            self.problem
+            if self.cfg.potential == "smoothed"
+            else Problem(self.cfg.replace(potential="smoothed"), robot.singular_points())
+        )
+        t = time.perf_counter()
+        self._build()
+        self.build_time_s = time.perf_counter() - t
+        self.reset()
+
+    @classmethod
+    def available(cls) -> tuple[bool, str]:
+        """(usable here, install hint if not)."""
+        return True, ""
+
+    def reset(self) -> None:
+        """Forget every warm start (start of a run)."""
+        self._reset()
+
+    def step(self, x0, target) -> StepResult:
+        """One control step, timed by wall clock around the whole call (perf_counter_ns)."""
+        x0 = np.asarray(x0, dtype=float)
+        t = time.perf_counter_ns()
+        xdot_d = desired_velocity(x0, target, self.cfg)
+        res = self._solve(x0, target, xdot_d)
+        res.wall_time_s = (time.perf_counter_ns() - t) * 1e-9
+        return res
+
+    def smoothed_cost(self, x0, xdot_d, U) -> float:
+        return self.eval_problem.cost(x0, xdot_d, U, "smoothed")
+
+    # ---------------------------------------------------------------- to implement
+    def _build(self) -> None:  # noqa: B027 - optional hook
+        """Build solver objects and functions once (timed as build_time_s)."""
+
+    @abstractmethod
+    def _reset(self) -> None: ...
+
+    @abstractmethod
+    def _solve(self, x0: np.ndarray, target, xdot_d: np.ndarray) -> StepResult: ...
+
+
+def shift_plan(U: np.ndarray) -> np.ndarray:
+    """Warm start for the next step: drop u_0, repeat the last input (receding horizon)."""
+    out = np.empty_like(U)
+    out[:-1] = U[1:]
+    out[-1] = U[-1]
+    return out

@@ -1,0 +1,70 @@
+"""``pmp``: the paper's controller, gradient descent on the discrete PMP (eq. 15-17, 23-24).
+
+Per control step: warm start from the previous plan shifted by one step, then a fixed number of
+iterations u ← u − K ∂H/∂u, the gradient coming from the costate recursion in condensed form
+(:meth:`mpc_bench.problem.Problem.cost_grad_z`; no Python loop over the horizon).  The descent
+runs on the smoothed potential by default, on the paper's original potential with
+``potential=original``; the reported cost is always the smoothed one so that gaps compare alike.
+
+Divergence (a non-finite plan, or a cost above ``diverge_factor`` × max(J(warm start), 1)) is
+reported as status ``diverged`` and handled by the defined fallback: the step returns the warm
+start (the shifted previous plan), which is also kept as the next warm start.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .base import Controller, StepResult, shift_plan
+
+
+class PMPController(Controller):
+    name = "pmp"
+    description = (
+        "the paper's hand-written PMP gradient descent (eq. 23-24), fixed K and iterations"
+    )
+    scopes = ("pmp",)
+
+    def _build(self) -> None:
+        self.K = float(self.settings["K"])
+        self.iterations = int(self.settings["iterations"])
+        self.diverge_factor = float(self.settings["diverge_factor"])
+
+    def _reset(self) -> None:
+        self._U = np.zeros((self.cfg.N, 2))
+
+    def _solve(self, x0, target, xdot_d) -> StepResult:
+        pr = self.problem
+        warm = shift_plan(self._U)
+        Z0 = pr.free_response(x0)
+        J_warm, g = pr.cost_grad_z(Z0, xdot_d, warm)
+        U = warm - self.K * g
+        for _ in range(self.iterations - 1):
+            _, g = pr.cost_grad_z(Z0, xdot_d, U)
+            U -= self.K * g
+        cost = self.smoothed_cost(x0, xdot_d, U)
+        limit = self.diverge_factor * max(abs(J_warm), 1.0)
+        if not (np.isfinite(U).all() and math.isfinite(cost)) or cost > limit:
+            self._U = warm
+            return StepResult(
+                u=warm[0].copy(),
+                status="diverged",
+                iterations=self.iterations,
+                cost=self.smoothed_cost(x0, xdot_d, warm),
+                xdot_d=xdot_d,
+                U=warm,
+                X=pr.predict(x0, warm),
+                info={"diverged_cost": cost},
+            )
+        self._U = U
+        return StepResult(
+            u=U[0].copy(),
+            status="ok",
+            iterations=self.iterations,
+            cost=cost,
+            xdot_d=xdot_d,
+            U=U,
+            X=pr.predict(x0, U),
+        )

@@ -1,0 +1,357 @@
+"""The benchmark problem: one MPC solve of the paper's spherical ICM controller (SPEC §4).
+
+Owns the dynamics (eq. 9), the held desired velocity (eq. 18-22), the cost (eq. 6, 10-14) with the
+original and the smoothed repulsive potentials, and its exact gradient, both by the costate
+recursion of the discrete Pontryagin minimum principle (eq. 16, 17, 24) and in condensed,
+vectorised form for the hot path.  Every controller and every reference solver evaluates *this*
+cost, so optimality gaps compare like with like.
+
+Condensed form.  With c1 = c2 = 1 the two axes decouple and, for the input sequence
+U = (u_0 ... u_{N-1}) of shape (N, 2), the predicted positions and velocities at k = 1..N are
+
+    P = p_0 + k dt v_0 + G_p U,      G_p[k-1, j] = dt² (k - j - 1/2)   for j < k,
+    V = v_0 + G_v U,                 G_v[k-1, j] = dt                  for j < k,
+
+so that J(U) and ∇J(U) = U R + G_pᵀ ∇_P ℓ + G_vᵀ ∇_V ℓ need two small matrix products and one
+pass over the (N × 2M) stage-potential pairs.  ``G_pᵀ g`` is exactly the backward costate sum of
+eq. (16), which :meth:`Problem.gradient_costate` computes step by step as the reference.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+
+import numpy as np
+
+from .errors import ConfigError
+
+POTENTIALS = ("smoothed", "original")
+
+#: |θ_d| within this of π/2 means the set point is a pure rotation: φ is undefined there, so its
+#: error is taken as zero (SPEC §4).
+POLE_BAND = 0.05
+
+
+def wrap_angle(a):
+    """Wrap to (-π, π]; ceil-based (cheaper than atan2(sin, cos), SOLVER_NOTES)."""
+    return a - 2.0 * np.pi * np.ceil((np.asarray(a) - np.pi) / (2.0 * np.pi))
+
+
+@dataclass(frozen=True)
+class ProblemConfig:
+    """Every number of one MPC problem (SPEC §4).  Units: rad, s.
+
+    The paper publishes N, dt, K (solver side), x_max, r0, a, b but not Q, R, μ; the defaults
+    below are this suite's documented choice (README, "Default weights"):
+
+    - ``kp`` = q11/q33 = q22/q44 = 6 [1/s], the gain of eq. (18)-(19), Fig. 3's k_p;
+    - ``q33`` = ``q44`` = 200 [s²/rad²·(1/s)²]: with these a, b the Hessian of J w.r.t. U is
+      roughly q33·0.04 + R, so with R = 10 its eigenvalues lie in about [10, 20] and the paper's
+      K = 0.065 contracts every mode (0.35 ≤ |1 - Kλ| < 1); q33 ≈ 1 would make K = 0.065 about
+      100 times too small (SOLVER_NOTES);
+    - ``r`` = 10: R = r·I; sqrt(r/q33) ≈ 0.22 s is the time constant of velocity tracking,
+      inside the 0.32 s horizon;
+    - ``mu`` = 100: the potentials have to compete with the tracking term (q33 · 1 (rad/s)² per
+      stage) to bend the predicted path around the r0 ellipses at x_max = π; with μ = 2 the ICM
+      passes the singular points at r ≈ 0.5, with μ = 100 at r ≈ 0.9, and K = 0.065 still
+      converges (μ ≥ 200 starts to show local minima on the far side of a singular point).
+    """
+
+    dt: float = 0.02  #: control period and MPC step [s]
+    N: int = 16  #: horizon [steps]
+    kp: float = 6.0  #: q11/q33 = q22/q44, gain of the desired velocity, eq. (18)-(19) [1/s]
+    q33: float = 200.0  #: weight on the φ̇ tracking error
+    q44: float = 200.0  #: weight on the θ̇ tracking error
+    r: float = 10.0  #: R = r·I, weight on the input (ICM acceleration)
+    mu: float = 100.0  #: scale μ of the repulsive potentials, eq. (13)
+    r0: float = 1.4  #: influence radius of the potentials (normalised), eq. (13)
+    a: float = 0.5  #: φ half-axis of the normalised distance, eq. (14) [rad]
+    b: float = 0.15  #: θ half-axis of the normalised distance, eq. (14) [rad]
+    eps: float = 0.1  #: smoothing ε of the smoothed potential (normalised)
+    delta: float = 0.1  #: smoothing δ of the smoothed potential
+    x_max: float = math.pi  #: ICM speed limit, eq. (21)-(22) [rad/s]
+    potential: str = "smoothed"  #: which potential the *controller* descends on
+
+    def __post_init__(self):
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name == "potential":
+                if v not in POTENTIALS:
+                    raise ConfigError(
+                        f"potential = {v!r} is unknown; use one of {', '.join(POTENTIALS)}"
+                    )
+                continue
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise ConfigError(f"{f.name} = {v!r} must be a finite number")
+        if int(self.N) != self.N or self.N < 1:
+            raise ConfigError(f"N = {self.N} must be an integer >= 1 (the horizon in steps)")
+        object.__setattr__(self, "N", int(self.N))
+        for name in ("dt", "r", "r0", "a", "b", "x_max"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"{name} = {getattr(self, name)} must be > 0")
+        for name in ("kp", "q33", "q44", "mu", "eps", "delta"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{name} = {getattr(self, name)} must be >= 0")
+        if self.potential == "smoothed" and self.eps == 0 and self.delta == 0:
+            pass  # equals the original; allowed, the limit case of SPEC §4
+
+    @property
+    def Q(self) -> np.ndarray:
+        """Q = diag(q11, q22, q33, q44) of eq. (11); q11, q22 only set the desired velocity."""
+        return np.diag([self.kp * self.q33, self.kp * self.q44, self.q33, self.q44])
+
+    @property
+    def R(self) -> np.ndarray:
+        """R of eq. (12)."""
+        return self.r * np.eye(2)
+
+    def replace(self, **changes) -> ProblemConfig:
+        """A copy with some fields changed (validated again)."""
+        d = asdict(self)
+        unknown = set(changes) - set(d)
+        if unknown:
+            raise TypeError(f"unknown ProblemConfig field(s): {', '.join(sorted(unknown))}")
+        d.update(changes)
+        return ProblemConfig(**d)
+
+
+def dynamics_matrices(dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """A = ∂f/∂x and B = ∂f/∂u of eq. (9) with c1 = c2 = 1."""
+    A = np.eye(4)
+    A[0, 2] = A[1, 3] = dt
+    B = np.zeros((4, 2))
+    B[0, 0] = B[1, 1] = 0.5 * dt * dt
+    B[2, 0] = B[3, 1] = dt
+    return A, B
+
+
+def simulate(x0, U, dt: float) -> np.ndarray:
+    """States x_0..x_N (N+1, 4) under eq. (9), step by step (reference for the condensed form)."""
+    A, B = dynamics_matrices(dt)
+    U = np.asarray(U, dtype=float)
+    X = np.empty((U.shape[0] + 1, 4))
+    X[0] = x0
+    for k in range(U.shape[0]):
+        X[k + 1] = A @ X[k] + B @ U[k]
+    return X
+
+
+def desired_velocity(x0, target, cfg: ProblemConfig) -> np.ndarray:
+    """Held desired ICM velocity ẋ_d, eq. (18)-(22), pointing *toward* the set point.
+
+    The φ error is wrapped (the short way round) and set to zero when the target is a pure
+    rotation (|θ_d| within ``POLE_BAND`` of π/2), where φ is undefined.
+    """
+    phi0, theta0 = float(x0[0]), float(x0[1])
+    phi_d, theta_d = float(target[0]), float(target[1])
+    e_phi = float(wrap_angle(phi_d - phi0))
+    if abs(theta_d) > 0.5 * math.pi - POLE_BAND:
+        e_phi = 0.0
+    e_theta = theta_d - theta0
+    x_eq = np.array([cfg.kp * e_phi, cfg.kp * e_theta])
+    n = math.hypot(x_eq[0], x_eq[1])
+    if n > cfg.x_max:
+        x_eq *= cfg.x_max / n
+    return x_eq
+
+
+class Problem:
+    """Cost J(U) and its gradient for one robot's singular points and one :class:`ProblemConfig`.
+
+    Built once per controller; every per-step method takes x_0 and ẋ_d so that nothing is
+    rebuilt inside the control loop.  Arrays are float64; U has shape (N, 2).
+    """
+
+    def __init__(self, cfg: ProblemConfig, singular_points):
+        self.cfg = cfg
+        C = np.asarray(singular_points, dtype=float)
+        if C.ndim != 2 or C.shape[1] != 2 or C.shape[0] < 1:
+            raise ConfigError(f"singular_points must have shape (2M, 2), got {C.shape}")
+        self.C = C
+        N, dt = cfg.N, cfg.dt
+        self.A, self.B = dynamics_matrices(dt)
+        k = np.arange(1, N + 1)[:, None]
+        j = np.arange(N)[None, :]
+        lower = j < k
+        Gp = np.where(lower, dt * dt * (k - j - 0.5), 0.0)
+        Gv = np.where(lower, dt, 0.0)
+        #: stacked condensing matrix: rows 0..N-1 positions, N..2N-1 velocities of x_1..x_N
+        self.G = np.vstack([Gp, Gv])
+        self.GT = np.ascontiguousarray(self.G.T)
+        self._kdt = np.concatenate([k[:, 0] * dt, np.zeros(N)])[:, None]  # multiplies v_0
+        self._pos_mask = np.concatenate([np.ones(N), np.zeros(N)])[:, None]  # multiplies p_0
+        self._inv_ab2 = np.array([1.0 / cfg.a**2, 1.0 / cfg.b**2])
+        self._qv = np.array([cfg.q33, cfg.q44])
+        self._rdiag = np.array([cfg.r, cfg.r])
+        self._inv_r0 = 1.0 / cfg.r0
+
+    # ------------------------------------------------------------------ trajectory
+    def free_response(self, x0) -> np.ndarray:
+        """Positions and velocities of x_1..x_N for U = 0, shape (2N, 2)."""
+        x0 = np.asarray(x0, dtype=float)
+        return self._pos_mask * x0[:2] + self._kdt * x0[2:] + (1.0 - self._pos_mask) * x0[2:]
+
+    def predict(self, x0, U) -> np.ndarray:
+        """States x_0..x_N, shape (N+1, 4), by the condensed form."""
+        Z = self.free_response(x0) + self.G @ U
+        N = self.cfg.N
+        X = np.empty((N + 1, 4))
+        X[0] = x0
+        X[1:, :2] = Z[:N]
+        X[1:, 2:] = Z[N:]
+        return X
+
+    # ------------------------------------------------------------------ potentials
+    def _deltas(self, P):
+        D = P[..., None, :] - self.C  # (..., 2M, 2)
+        D[..., 0] = wrap_angle(D[..., 0])
+        return D
+
+    def normalised_distance(self, phi_theta) -> np.ndarray:
+        """r_i of eq. (14) for points (..., 2) against every singular point: shape (..., 2M)."""
+        D = self._deltas(np.asarray(phi_theta, dtype=float))
+        return np.sqrt((D * D * self._inv_ab2).sum(-1))
+
+    def potential(self, P, kind: str | None = None) -> np.ndarray:
+        """Σ_i J_i at each point of P (..., 2): eq. (13) ('original') or the smoothed form."""
+        kind = kind or self.cfg.potential
+        D = self._deltas(np.asarray(P, dtype=float))
+        r2 = (D * D * self._inv_ab2).sum(-1)
+        mu = self.cfg.mu
+        if kind == "original":
+            with np.errstate(divide="ignore"):
+                w = np.maximum(0.0, 1.0 / np.sqrt(r2) - self._inv_r0)
+            return (mu * w * w).sum(-1)
+        w = np.maximum(0.0, 1.0 / np.sqrt(r2 + self.cfg.eps**2) - self._inv_r0)
+        return (mu * w**3 / (w + self.cfg.delta)).sum(-1)
+
+    def potential_grad(self, P, kind: str | None = None):
+        """(Σ_i J_i, ∇_(φ,θ) Σ_i J_i) at each point of P (N, 2): shapes (N,) and (N, 2)."""
+        kind = kind or self.cfg.potential
+        D = self._deltas(P)
+        S = D * self._inv_ab2  # ½ ∂(r²)/∂(φ, θ)
+        r2 = (D * S).sum(-1)
+        mu = self.cfg.mu
+        if kind == "original":
+            # J = μ w², w = 1/r - 1/r0;  ∂J/∂z = -2μ w / r³ · S
+            with np.errstate(divide="ignore", invalid="ignore"):
+                inv_r = 1.0 / np.sqrt(r2)
+            w = np.maximum(0.0, inv_r - self._inv_r0)
+            J = mu * w * w
+            c = -2.0 * mu * w * inv_r**3
+        else:
+            # J = μ w³/(w+δ), w = 1/ρ - 1/r0, ρ = sqrt(r² + ε²);
+            # ∂J/∂w = μ w²(2w + 3δ)/(w + δ)², ∂w/∂z = -S/ρ³
+            inv_rho = 1.0 / np.sqrt(r2 + self.cfg.eps**2)
+            w = np.maximum(0.0, inv_rho - self._inv_r0)
+            wd = 1.0 / (w + self.cfg.delta)
+            w2 = w * w
+            J = mu * w2 * w * wd
+            c = -mu * w2 * (2.0 * w + 3.0 * self.cfg.delta) * wd * wd * inv_rho**3
+        g = (c[..., None] * S).sum(-2)
+        return J.sum(-1), g
+
+    def potential_hessian(self, P) -> np.ndarray:
+        """Exact Hessian of the smoothed Σ_i J_i w.r.t. (φ, θ) at each point of P: (N, 2, 2).
+
+        Indefinite across the ring around a singular point (a maximum sits at its centre), so SQP
+        must project it (SOLVER_NOTES).  With s = r², J = F(s):
+        F' = J_w·(-1/(2ρ³)),  F'' = J_ww/(4ρ⁶) + 3 J_w/(4ρ⁵),
+        H = F''·∇s∇sᵀ + F'·diag(2/a², 2/b²),  ∇s = 2 S.
+        """
+        D = self._deltas(np.asarray(P, dtype=float))
+        S = D * self._inv_ab2
+        r2 = (D * S).sum(-1)
+        mu, dl = self.cfg.mu, self.cfg.delta
+        rho = np.sqrt(r2 + self.cfg.eps**2)
+        w = np.maximum(0.0, 1.0 / rho - self._inv_r0)
+        Jw = mu * w * w * (2.0 * w + 3.0 * dl) / (w + dl) ** 2
+        Jww = 2.0 * mu * w * (w * w + 3.0 * dl * w + 3.0 * dl * dl) / (w + dl) ** 3
+        F1 = -Jw / (2.0 * rho**3)
+        F2 = Jww / (4.0 * rho**6) + 3.0 * Jw / (4.0 * rho**5)
+        gs = 2.0 * S
+        H = (F2[..., None, None] * gs[..., :, None] * gs[..., None, :]).sum(-3)
+        H += F1.sum(-1)[..., None, None] * np.diag(2.0 * self._inv_ab2)
+        return H
+
+    # ------------------------------------------------------------------ cost and gradient
+    def cost(self, x0, xdot_d, U, kind: str | None = None) -> float:
+        """J(U) of SPEC §4 (the k = 0 state term left out) on the given potential."""
+        U = np.asarray(U, dtype=float)
+        Z = self.free_response(x0) + self.G @ U
+        N = self.cfg.N
+        ev = Z[N:] - xdot_d
+        J = 0.5 * float((U * U * self._rdiag).sum()) + 0.5 * float((ev * ev * self._qv).sum())
+        return J + float(self.potential(Z[:N], kind).sum())
+
+    def cost_grad(self, x0, xdot_d, U, kind: str | None = None) -> tuple[float, np.ndarray]:
+        """(J(U), ∂J/∂U) in condensed form."""
+        return self.cost_grad_z(self.free_response(x0), xdot_d, U, kind)
+
+    def cost_grad_z(self, Z0, xdot_d, U, kind: str | None = None) -> tuple[float, np.ndarray]:
+        """(J(U), ∂J/∂U) given the free response Z0 = :meth:`free_response` (x_0): the hot path.
+
+        The PMP controller computes Z0 once per control step and calls this every iteration.
+        """
+        N = self.cfg.N
+        Z = Z0 + self.G @ U
+        ev = Z[N:] - xdot_d
+        Jp, gP = self.potential_grad(Z[:N], kind)
+        gz = np.empty((2 * N, 2))
+        gz[:N] = gP
+        np.multiply(ev, self._qv, out=gz[N:])
+        grad = self.GT @ gz
+        grad += U * self._rdiag
+        J = 0.5 * float((U * U * self._rdiag).sum()) + 0.5 * float((ev * gz[N:]).sum())
+        return J + float(Jp.sum()), grad
+
+    def gradient_costate(self, x0, xdot_d, U, kind: str | None = None) -> np.ndarray:
+        """∂J/∂U by the PMP costate recursion, eq. (16), (17), (24); a loop over k (reference).
+
+        λ_N = ∇ℓ(x_N),  λ_k = ∇ℓ(x_k) + Aᵀλ_{k+1},  ∂H/∂u_k = R u_k + Bᵀλ_{k+1}.
+        """
+        U = np.asarray(U, dtype=float)
+        X = simulate(x0, U, self.cfg.dt)
+        N = self.cfg.N
+        _, gP = self.potential_grad(X[1:, :2], kind)
+        grads_l = np.zeros((N + 1, 4))
+        grads_l[1:, :2] = gP
+        grads_l[1:, 2:] = (X[1:, 2:] - xdot_d) * self._qv
+        lam = grads_l[N].copy()
+        out = np.empty_like(U)
+        for k in range(N - 1, -1, -1):
+            out[k] = self.cfg.R @ U[k] + self.B.T @ lam
+            lam = grads_l[k] + self.A.T @ lam
+        return out
+
+    def hessian_quadratic(self) -> np.ndarray:
+        """Hessian of the quadratic (non-potential) part of J w.r.t. vec(U) (2N × 2N).
+
+        vec(U) orders the inputs axis-major: [u_φ,0 … u_φ,N-1, u_θ,0 … u_θ,N-1].
+        """
+        N = self.cfg.N
+        Gv = self.G[N:]
+        H = np.zeros((2 * N, 2 * N))
+        for ax, q in enumerate(self._qv):
+            H[ax * N : (ax + 1) * N, ax * N : (ax + 1) * N] = q * Gv.T @ Gv + self.cfg.r * np.eye(N)
+        return H
+
+    def config_dict(self) -> dict:
+        """Every number of the problem, as `mpc-bench solve --json` prints it."""
+        c = self.cfg
+        return {
+            "dt": c.dt,
+            "N": c.N,
+            "Q": c.Q.tolist(),
+            "R": c.R.tolist(),
+            "mu": c.mu,
+            "r0": c.r0,
+            "a": c.a,
+            "b": c.b,
+            "eps": c.eps,
+            "delta": c.delta,
+            "x_max": c.x_max,
+            "potential": c.potential,
+            "singular_points": self.C.tolist(),
+        }

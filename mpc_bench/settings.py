@@ -1,0 +1,271 @@
+"""Every setting that `--set KEY=VALUE` accepts: key, default, unit, meaning, validation.
+
+One flat namespace (``K``, ``N``, ``iterations``, ``qp_backend`` …) so that the same key works in
+`run`, `solve`, `bench` and as a swept axis of `tune`.  Defaults for the problem come from
+:class:`mpc_bench.problem.ProblemConfig`; a scenario file may override ``x_max``; the user's
+``--set`` overrides both.  Unknown keys and malformed values raise :class:`ConfigError` with one
+line that says what to do.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Any
+
+from .errors import ConfigError
+from .problem import ProblemConfig
+
+
+@dataclass(frozen=True)
+class Setting:
+    key: str
+    default: Any
+    unit: str
+    doc: str
+    kind: type = float
+    choices: tuple | None = None
+    minimum: float | None = None  #: inclusive lower bound
+    positive: bool = False  #: strictly > 0
+    scope: str = "problem"
+
+
+_PROBLEM_DOCS = {
+    "dt": ("s", "MPC step and control period (eq. 9)"),
+    "N": ("steps", "prediction horizon"),
+    "kp": ("1/s", "gain q11/q33 = q22/q44 of the desired velocity (eq. 18-19)"),
+    "q33": ("-", "weight on the phi-rate tracking error (eq. 11)"),
+    "q44": ("-", "weight on the theta-rate tracking error (eq. 11)"),
+    "r": ("-", "input weight, R = r*I (eq. 12)"),
+    "mu": ("-", "scale of the repulsive potentials (eq. 13)"),
+    "r0": ("-", "influence radius of the potentials, normalised (eq. 13)"),
+    "a": ("rad", "phi half-axis of the normalised distance (eq. 14)"),
+    "b": ("rad", "theta half-axis of the normalised distance (eq. 14)"),
+    "eps": ("-", "smoothing epsilon of the smoothed potential (SPEC §4)"),
+    "delta": ("-", "smoothing delta of the smoothed potential (SPEC §4)"),
+    "x_max": ("rad/s", "ICM speed limit (eq. 21-22); a scenario file may set it"),
+    "potential": ("-", "potential the controller descends on: smoothed | original"),
+}
+
+
+def _problem_settings() -> list[Setting]:
+    out = []
+    base = ProblemConfig()
+    for f in fields(ProblemConfig):
+        unit, doc = _PROBLEM_DOCS[f.name]
+        v = getattr(base, f.name)
+        if f.name == "potential":
+            out.append(Setting(f.name, v, unit, doc, str, choices=("smoothed", "original")))
+        elif f.name == "N":
+            out.append(Setting(f.name, v, unit, doc, int, minimum=1))
+        elif f.name in ("dt", "r", "r0", "a", "b", "x_max"):
+            out.append(Setting(f.name, v, unit, doc, float, positive=True))
+        else:
+            out.append(Setting(f.name, v, unit, doc, float, minimum=0.0))
+    return out
+
+
+_OTHER = [
+    # --- pmp (SPEC §5)
+    Setting("K", 0.065, "-", "PMP step width of eq. (23)", float, positive=True, scope="pmp"),
+    Setting(
+        "iterations",
+        10,
+        "-",
+        "PMP gradient iterations per control step",
+        int,
+        minimum=1,
+        scope="pmp",
+    ),
+    Setting(
+        "diverge_factor",
+        1e3,
+        "-",
+        "PMP: cost above this times max(J(warm start), 1) counts as divergence",
+        float,
+        positive=True,
+        scope="pmp",
+    ),
+    # --- ipopt
+    Setting(
+        "shooting",
+        "multiple",
+        "-",
+        "IPOPT transcription: single | multiple",
+        str,
+        choices=("single", "multiple"),
+        scope="ipopt",
+    ),
+    Setting(
+        "tol",
+        "mid",
+        "-",
+        "IPOPT tolerance profile: low (1e-3) | mid (1e-6) | high (1e-9)",
+        str,
+        choices=("low", "mid", "high"),
+        scope="ipopt",
+    ),
+    # --- sqp
+    Setting(
+        "qp_backend",
+        "osqp",
+        "-",
+        "QP backend of sqp / sqp-rti (see `mpc-bench list`)",
+        str,
+        scope="sqp",
+    ),
+    Setting(
+        "sqp_iterations",
+        20,
+        "-",
+        "maximum SQP iterations per step of converged `sqp`",
+        int,
+        minimum=1,
+        scope="sqp",
+    ),
+    Setting(
+        "hessian",
+        "gauss-newton",
+        "-",
+        "SQP Hessian of the potentials: gauss-newton | psd (eigen-clipped exact)",
+        str,
+        choices=("gauss-newton", "psd"),
+        scope="sqp",
+    ),
+    # --- pf (SPEC §5.1)
+    Setting(
+        "pf_preset",
+        "paper",
+        "-",
+        "potential-field preset: paper | cob3-ini",
+        str,
+        choices=("paper", "cob3-ini"),
+        scope="pf",
+    ),
+    # --- closed loop (SPEC §6)
+    Setting("plant_dt", 0.001, "s", "plant integration step", float, positive=True, scope="sim"),
+    Setting("delay", 0.010, "s", "measurement transport delay", float, minimum=0.0, scope="sim"),
+    Setting(
+        "rho_stiffness",
+        16.0,
+        "1/s^2 per kg",
+        "rho filter stiffness ([PotFieldCtrl])",
+        float,
+        positive=True,
+        scope="sim",
+    ),
+    Setting(
+        "rho_damping",
+        4.0,
+        "1/s per kg",
+        "rho filter damping ([PotFieldCtrl])",
+        float,
+        minimum=0.0,
+        scope="sim",
+    ),
+    Setting(
+        "rho_mass",
+        0.2,
+        "kg",
+        "rho filter virtual mass ([PotFieldCtrl])",
+        float,
+        positive=True,
+        scope="sim",
+    ),
+    Setting(
+        "seed", 0, "-", "random seed (generated set points, noise)", int, minimum=0, scope="sim"
+    ),
+    # --- metrics (SPEC §8)
+    Setting(
+        "budget_ms",
+        20.0,
+        "ms",
+        "real-time budget per control step",
+        float,
+        positive=True,
+        scope="metrics",
+    ),
+    Setting(
+        "gap_every",
+        0,
+        "steps",
+        "compute the reference optimum J* every k-th step (0: never)",
+        int,
+        minimum=0,
+        scope="metrics",
+    ),
+]
+
+SETTINGS: dict[str, Setting] = {s.key: s for s in _problem_settings() + _OTHER}
+
+
+def defaults() -> dict[str, Any]:
+    return {k: s.default for k, s in SETTINGS.items()}
+
+
+def _convert(s: Setting, value: Any) -> Any:
+    """Typed value of one setting or ConfigError; accepts strings (from the command line)."""
+    name = f"setting {s.key}"
+    if s.kind is str:
+        v = str(value)
+        if s.choices and v not in s.choices:
+            raise ConfigError(f"{name} = {v!r} is not one of: {', '.join(s.choices)}")
+        return v
+    if isinstance(value, bool):
+        raise ConfigError(f"{name} = {value!r} must be a number")
+    try:
+        if s.kind is int:
+            f = float(value)
+            if not f.is_integer():
+                raise ValueError
+            v = int(f)
+        else:
+            v = float(value)
+    except (TypeError, ValueError):
+        kind = "an integer" if s.kind is int else "a number"
+        raise ConfigError(f"{name} = {value!r} must be {kind}") from None
+    if not math.isfinite(v):
+        raise ConfigError(f"{name} = {value!r} must be finite")
+    if s.positive and v <= 0:
+        raise ConfigError(f"{name} = {v} must be > 0")
+    if s.minimum is not None and v < s.minimum:
+        raise ConfigError(f"{name} = {v} must be >= {s.minimum:g}")
+    return v
+
+
+def validate(overrides: dict[str, Any]) -> dict[str, Any]:
+    """Typed copy of ``overrides``; unknown keys and bad values raise ConfigError."""
+    out = {}
+    for k, v in overrides.items():
+        if k not in SETTINGS:
+            near = [key for key in SETTINGS if key.lower() == str(k).lower()]
+            hint = f"did you mean {near[0]}? " if near else ""
+            raise ConfigError(
+                f"unknown setting {k!r}; {hint}run `mpc-bench list` for every setting key"
+            )
+        out[k] = _convert(SETTINGS[k], v)
+    return out
+
+
+def parse_assignments(items: list[str] | None) -> dict[str, Any]:
+    """Parse ``["K=0.1", "N=8"]`` from `--set` into a validated dict."""
+    raw = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--set {item!r} must look like KEY=VALUE, e.g. --set K=0.065")
+        raw[key.strip()] = value.strip()
+    return validate(raw)
+
+
+def resolve(*layers: dict[str, Any]) -> dict[str, Any]:
+    """Defaults overlaid by each layer in turn (later wins), all validated."""
+    out = defaults()
+    for layer in layers:
+        out.update(validate(layer))
+    return out
+
+
+def problem_config(settings: dict[str, Any]) -> ProblemConfig:
+    """The :class:`ProblemConfig` named by a resolved settings dict."""
+    return ProblemConfig(**{f.name: settings[f.name] for f in fields(ProblemConfig)})
