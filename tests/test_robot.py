@@ -1,0 +1,457 @@
+"""Tests of mpc_bench.robot: spherical twist, wheel IK/FK, singular points, robot data."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+
+from mpc_bench.errors import ConfigError
+from mpc_bench.robot import (
+    PRESETS,
+    Undercarriage,
+    cob3,
+    load_undercarriage,
+    spherical_to_twist,
+    twist_to_spherical,
+    wrap_angle,
+)
+
+ROBOT = cob3()
+ATOL = 1e-9  # round trips that are exact up to rounding
+
+speeds = st.floats(-2.0, 2.0, allow_nan=False)
+rates = st.floats(-5.0, 5.0, allow_nan=False)
+angles = st.floats(-math.pi, math.pi, allow_nan=False)
+thetas = st.floats(-1.5, 1.5, allow_nan=False)
+any_angles = st.floats(-50.0, 50.0, allow_nan=False)
+
+
+def three_wheeler() -> Undercarriage:
+    ang = np.deg2rad([60.0, 180.0, 300.0])
+    data = ROBOT.to_dict() | {
+        "name": "tri",
+        "positions": (0.3 * np.column_stack([np.cos(ang), np.sin(ang)])).tolist(),
+        "d_max": 0.3,
+    }
+    return Undercarriage.from_dict(data)
+
+
+def min_unit_speed(robot: Undercarriage, phi: float, theta: float) -> float:
+    """Smallest steering-axis speed of the unit-rho twist: distance from a singular point."""
+    vx, vy, om = spherical_to_twist(1.0, phi, theta, robot.d_max)
+    return float(np.linalg.norm(robot.wheel_velocities(vx, vy, om), axis=-1).min())
+
+
+# -- angles and the spherical twist ---------------------------------------------------------------
+
+
+@given(any_angles)
+def test_wrap_angle_range_and_congruence(a):
+    w = wrap_angle(a)
+    assert -math.pi < w <= math.pi
+    k = (a - w) / (2 * math.pi)
+    assert abs(k - round(k)) < 1e-9
+
+
+@given(st.floats(-math.pi, math.pi, allow_nan=False).filter(lambda a: a > -math.pi))
+def test_wrap_angle_identity_in_range(a):
+    assert wrap_angle(a) == a
+
+
+def test_wrap_angle_ends_and_broadcast():
+    assert wrap_angle(-math.pi) == math.pi
+    assert wrap_angle(math.pi) == math.pi
+    assert wrap_angle(3 * math.pi) == pytest.approx(math.pi)
+    out = wrap_angle(np.array([[0.0, 7.0], [-7.0, 4 * math.pi]]))
+    assert out.shape == (2, 2)
+    np.testing.assert_allclose(
+        out, [[0.0, 7.0 - 2 * math.pi], [2 * math.pi - 7.0, 0.0]], atol=1e-12
+    )
+
+
+@given(speeds, speeds, rates)
+def test_twist_spherical_round_trip(vx, vy, om):
+    rho, phi, theta = twist_to_spherical(vx, vy, om, ROBOT.d_max)
+    assert rho >= 0.0
+    assert -math.pi / 2 <= theta <= math.pi / 2
+    assert -math.pi < phi <= math.pi
+    back = spherical_to_twist(rho, phi, theta, ROBOT.d_max)
+    np.testing.assert_allclose(back, (vx, vy, om), atol=ATOL)
+
+
+@given(st.floats(1e-3, 3.0), angles.filter(lambda a: a > -math.pi), thetas)
+def test_spherical_twist_round_trip(rho, phi, theta):
+    twist = spherical_to_twist(rho, phi, theta, ROBOT.d_max)
+    r2, p2, t2 = twist_to_spherical(*twist, ROBOT.d_max)
+    assert r2 == pytest.approx(rho, rel=1e-12)
+    assert t2 == pytest.approx(theta, abs=1e-9)
+    assert abs(wrap_angle(p2 - phi)) < 1e-9
+
+
+def test_spherical_at_rest_and_pure_rotation():
+    assert twist_to_spherical(0.0, 0.0, 0.0, 0.3) == (0.0, 0.0, 0.0)
+    assert twist_to_spherical(-0.0, -0.0, 0.0, 0.3) == (0.0, 0.0, 0.0)
+    _, _, theta = twist_to_spherical(0.0, 0.0, -1.0, 0.3)
+    assert theta == pytest.approx(-math.pi / 2)
+    rho, phi, theta = twist_to_spherical(np.zeros(3), np.ones(3), np.zeros(3), 0.3)
+    assert rho.shape == phi.shape == theta.shape == (3,)
+
+
+@given(st.floats(1e-3, 3.0), st.floats(1e-3, 3.0), angles, thetas)
+def test_steering_angles_independent_of_rho(rho1, rho2, phi, theta):
+    assume(min_unit_speed(ROBOT, phi, theta) > 1e-3)
+    angles_ = []
+    for rho in (rho1, rho2):
+        v = ROBOT.wheel_velocities(*spherical_to_twist(rho, phi, theta, ROBOT.d_max))
+        angles_.append(np.arctan2(v[:, 1], v[:, 0]))
+        np.testing.assert_allclose(
+            wrap_angle(angles_[-1] - ROBOT.steering_angles(phi, theta)), 0.0, atol=1e-9
+        )
+    np.testing.assert_allclose(wrap_angle(angles_[0] - angles_[1]), 0.0, atol=1e-9)
+
+
+def test_steering_angles_broadcast():
+    phi = np.linspace(-3, 3, 12).reshape(3, 4)
+    theta = np.linspace(-1, 1, 4)
+    out = ROBOT.steering_angles(phi, theta)
+    assert out.shape == (3, 4, ROBOT.M)
+    np.testing.assert_array_equal(out[2, 1], ROBOT.steering_angles(phi[2, 1], theta[1]))
+    rates_ = ROBOT.steering_rates(phi, theta, 0.5, -0.2)
+    assert rates_.shape == (3, 4, ROBOT.M)
+    np.testing.assert_allclose(rates_[1, 3], ROBOT.steering_rates(phi[1, 3], theta[3], 0.5, -0.2))
+
+
+def test_wheel_velocities_formula():
+    v = ROBOT.wheel_velocities(0.2, -0.1, 0.5)
+    assert v.shape == (4, 2)
+    x, y = ROBOT.positions.T
+    np.testing.assert_allclose(v, np.column_stack([0.2 - 0.5 * y, -0.1 + 0.5 * x]))
+    assert ROBOT.wheel_velocities(np.zeros(5), 0.0, 0.0).shape == (5, 4, 2)
+
+
+# -- singular points ------------------------------------------------------------------------------
+
+
+def test_cob3_singular_points():
+    sp = ROBOT.singular_points()
+    assert sp.shape == (2 * ROBOT.M, 2)
+    np.testing.assert_allclose(np.sort(np.abs(sp[:, 0])), [0.9039] * 4 + [2.2377] * 4, atol=1e-4)
+    np.testing.assert_allclose(sp[:4, 1], math.pi / 4, atol=1e-4)
+    np.testing.assert_allclose(sp[4:, 1], -math.pi / 4, atol=1e-4)
+    # W1 is front-left: at omega > 0 its singular direction points to the right-front.
+    assert sp[0, 0] == pytest.approx(-0.9039, abs=1e-4)
+    assert sp[ROBOT.M, 0] == pytest.approx(2.2377, abs=1e-4)
+
+
+@pytest.mark.parametrize("robot", [ROBOT, three_wheeler()], ids=["cob3", "tri"])
+def test_wheel_stops_at_its_singular_point(robot):
+    sp = robot.singular_points()
+    for row, (phi, theta) in enumerate(sp):
+        speed = np.linalg.norm(
+            robot.wheel_velocities(*spherical_to_twist(1.0, phi, theta, robot.d_max)), axis=-1
+        )
+        i = row % robot.M
+        assert speed[i] < 1e-12
+        assert np.delete(speed, i).min() > 0.1
+
+
+# -- steering rates, eq. (4) ----------------------------------------------------------------------
+
+
+@settings(max_examples=200)
+@given(angles, thetas, rates, rates)
+def test_steering_rates_match_finite_differences(phi, theta, dphi, dtheta):
+    assume(min_unit_speed(ROBOT, phi, theta) > 0.1)
+    h = 1e-6
+    plus = ROBOT.steering_angles(phi + h * dphi, theta + h * dtheta)
+    minus = ROBOT.steering_angles(phi - h * dphi, theta - h * dtheta)
+    fd = wrap_angle(plus - minus) / (2 * h)
+    np.testing.assert_allclose(ROBOT.steering_rates(phi, theta, dphi, dtheta), fd, atol=1e-5)
+
+
+def test_steering_rate_grows_near_singular_point():
+    phi0, theta0 = ROBOT.singular_points()[0]
+    mags = [
+        abs(ROBOT.steering_rates(phi0, theta0 + eps, 1.0, 0.0)[0]) for eps in (1e-1, 1e-2, 1e-3)
+    ]
+    assert mags[0] < mags[1] < mags[2]
+    assert mags[2] > 50 * mags[0]
+    # Other wheels stay moderate.
+    assert np.abs(ROBOT.steering_rates(phi0, theta0 + 1e-3, 1.0, 0.0)[1:]).max() < 5.0
+
+
+# -- wheel set points -----------------------------------------------------------------------------
+
+
+def test_wheel_setpoints_nearest_branch_flips_drive():
+    phi, theta, rho = 0.4, 0.2, 0.5
+    raw = ROBOT.steering_angles(phi, theta)
+    speed = rho * np.linalg.norm(
+        ROBOT.wheel_velocities(*spherical_to_twist(1.0, phi, theta, ROBOT.d_max)), axis=-1
+    )
+    beta, beta_dot, drive = ROBOT.wheel_setpoints(rho, phi, theta, 0.0, 0.0, raw - 0.1)
+    np.testing.assert_allclose(beta, raw, atol=1e-12)
+    np.testing.assert_allclose(beta_dot, 0.0)
+    np.testing.assert_allclose(drive, speed / ROBOT.wheel_radius, rtol=1e-12)
+
+    current = raw + math.pi + 0.1
+    beta, _, drive = ROBOT.wheel_setpoints(rho, phi, theta, 0.0, 0.0, current)
+    np.testing.assert_allclose(beta, raw + math.pi, atol=1e-12)
+    np.testing.assert_allclose(drive, -speed / ROBOT.wheel_radius, rtol=1e-12)
+
+    # Unwrapped: several turns away, beta stays next to the current angle.
+    current = raw + 10 * math.pi + 0.05
+    beta, _, drive = ROBOT.wheel_setpoints(rho, phi, theta, 0.0, 0.0, current)
+    np.testing.assert_allclose(beta, current - 0.05, atol=1e-9)
+    assert np.all(drive > 0)
+
+
+@given(angles, thetas, rates, rates, st.lists(any_angles, min_size=4, max_size=4))
+def test_wheel_setpoints_within_quarter_turn(phi, theta, dphi, dtheta, current):
+    assume(min_unit_speed(ROBOT, phi, theta) > 1e-3)
+    current = np.array(current)
+    beta, beta_dot, _ = ROBOT.wheel_setpoints(0.7, phi, theta, dphi, dtheta, current)
+    assert np.all(np.abs(beta - current) <= math.pi / 2 + 1e-12)
+    # beta is congruent to the raw angle modulo pi, and rates are branch independent.
+    d = np.mod(beta - ROBOT.steering_angles(phi, theta) + 0.5, math.pi) - 0.5
+    np.testing.assert_allclose(d, 0.0, atol=1e-9)
+    np.testing.assert_allclose(beta_dot, ROBOT.steering_rates(phi, theta, dphi, dtheta))
+
+
+def test_wheel_setpoints_continuous_along_path():
+    # phi sweeps through the +-pi wrap, theta changes sign: no singular point on the path.
+    t = np.linspace(0.0, 1.0, 401)
+    phi = wrap_angle(2.0 + 2.5 * t)
+    theta = 0.3 - 0.6 * t
+    beta = ROBOT.steering_angles(phi[0], theta[0])
+    drives, betas = [], []
+    for p, th in zip(phi, theta, strict=True):
+        beta, _, drive = ROBOT.wheel_setpoints(0.5, p, th, 0.0, 0.0, beta)
+        betas.append(beta)
+        drives.append(drive)
+    assert np.abs(np.diff(betas, axis=0)).max() < 0.05
+    assert np.abs(np.diff(drives, axis=0)).max() < 0.1
+
+
+def test_wheel_setpoints_still_wheels_keep_angle():
+    current = np.array([0.3, -1.0, 2.0, 7.0])
+    beta, beta_dot, drive = ROBOT.wheel_setpoints(0.0, 1.0, 0.5, 2.0, 1.0, current)
+    np.testing.assert_array_equal(beta, current)
+    np.testing.assert_array_equal(beta_dot, 0.0)
+    np.testing.assert_array_equal(drive, 0.0)
+
+    phi0, theta0 = ROBOT.singular_points()[2]  # W3, omega > 0
+    beta, beta_dot, drive = ROBOT.wheel_setpoints(1.0, phi0, theta0, 0.3, 0.1, current)
+    assert beta[2] == current[2]
+    assert beta_dot[2] == 0.0
+    assert abs(drive[2]) < 1e-6
+    assert np.all(np.isfinite(beta_dot))
+    assert np.all(beta[[0, 1, 3]] != current[[0, 1, 3]])
+
+
+def test_wheel_setpoints_broadcast():
+    rho = np.array([0.2, 0.5, 1.0])
+    phi = np.array([0.1, -2.0, 3.0])
+    theta = np.array([0.0, 0.3, -0.4])
+    beta, beta_dot, drive = ROBOT.wheel_setpoints(rho, phi, theta, 0.2, 0.1, np.zeros(4))
+    assert beta.shape == beta_dot.shape == drive.shape == (3, 4)
+    one = ROBOT.wheel_setpoints(rho[1], phi[1], theta[1], 0.2, 0.1, np.zeros(4))
+    for a, b in zip((beta, beta_dot, drive), one, strict=True):
+        np.testing.assert_allclose(a[1], b)
+
+
+# -- forward kinematics, eq. (1) ------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("robot", [ROBOT, three_wheeler()], ids=["cob3", "tri"])
+@settings(max_examples=100)
+@given(speeds, speeds, rates, rates, rates, st.lists(any_angles, min_size=4, max_size=4))
+def test_forward_kinematics_round_trip(robot, vx, vy, om, dphi, dtheta, current):
+    rho, phi, theta = twist_to_spherical(vx, vy, om, robot.d_max)
+    assume(rho > 1e-3)
+    assume(min_unit_speed(robot, phi, theta) > 1e-2)
+    current = np.array(current[: robot.M])
+    beta, beta_dot, drive = robot.wheel_setpoints(rho, phi, theta, dphi, dtheta, current)
+    fvx, fvy, fom, res = robot.forward_kinematics(beta, drive, beta_dot)
+    np.testing.assert_allclose((fvx, fvy, fom), (vx, vy, om), atol=1e-9)
+    assert res < 1e-9
+
+
+def test_forward_kinematics_residual_detects_missteered_wheel():
+    rho, phi, theta = 0.6, 0.5, 0.3
+    beta, beta_dot, drive = ROBOT.wheel_setpoints(rho, phi, theta, 0.2, 0.0, np.zeros(4))
+    *_, res = ROBOT.forward_kinematics(beta, drive, beta_dot)
+    assert res < 1e-12
+    bad = beta.copy()
+    bad[1] += 0.3
+    *_, res_bad = ROBOT.forward_kinematics(bad, drive, beta_dot)
+    assert res_bad > 1e-2
+
+
+def test_forward_kinematics_broadcast():
+    beta = np.zeros((5, 4))
+    drive = np.tile(np.arange(5.0)[:, None], (1, 4))
+    vx, vy, om, res = ROBOT.forward_kinematics(beta, drive, 0.0)
+    assert vx.shape == vy.shape == om.shape == res.shape == (5,)
+    np.testing.assert_allclose(vx, ROBOT.wheel_radius * np.arange(5.0))
+    np.testing.assert_allclose(np.column_stack([vy, om, res]), 0.0, atol=1e-12)
+
+
+# -- steer/drive coupling -------------------------------------------------------------------------
+
+
+@given(st.lists(any_angles, min_size=4, max_size=4), st.lists(rates, min_size=4, max_size=4))
+def test_pure_steering_with_compensation_does_not_roll(beta, beta_dot):
+    beta, beta_dot = np.array(beta), np.array(beta_dot)
+    motor = ROBOT.motor_rate(0.0, beta_dot)
+    vx, vy, om, res = ROBOT.forward_kinematics(beta, motor, beta_dot)
+    np.testing.assert_allclose((vx, vy, om, res), 0.0, atol=1e-12)
+    np.testing.assert_allclose(ROBOT.wheel_speed(motor, beta_dot), 0.0, atol=1e-12)
+
+
+def test_uncompensated_steering_rolls():
+    beta = np.zeros(4)
+    beta_dot = np.full(4, 2.0)
+    *twist, _ = ROBOT.forward_kinematics(beta, np.zeros(4), beta_dot)
+    assert abs(twist[0]) > 0.05
+    # The compensation has both parts of the model: gear coupling and wheel offset.
+    expected = -(ROBOT.steer_offset / ROBOT.wheel_radius + ROBOT.steer_drive_coupling) * 2.0
+    np.testing.assert_allclose(ROBOT.motor_rate(0.0, beta_dot), expected)
+
+
+def test_setpoints_compensate_steering_rate():
+    # Same motion with and without steering rate: the motor command differs exactly by the
+    # coupling/offset term, and forward kinematics still recovers the twist.
+    rho, phi, theta = 0.4, 1.2, -0.3
+    b0, bd0, d0 = ROBOT.wheel_setpoints(rho, phi, theta, 0.0, 0.0, np.zeros(4))
+    b1, bd1, d1 = ROBOT.wheel_setpoints(rho, phi, theta, 1.5, 0.5, np.zeros(4))
+    np.testing.assert_array_equal(b0, b1)
+    assert np.abs(bd1).min() > 1e-3
+    k = ROBOT.steer_offset / ROBOT.wheel_radius + ROBOT.steer_drive_coupling
+    np.testing.assert_allclose(d1 - d0, -k * bd1, atol=1e-12)
+    twist = ROBOT.forward_kinematics(b1, d1, bd1)[:3]
+    np.testing.assert_allclose(twist, spherical_to_twist(rho, phi, theta, ROBOT.d_max), atol=1e-12)
+
+
+# -- robot data -----------------------------------------------------------------------------------
+
+
+def test_cob3_preset_data():
+    assert ROBOT.M == 4
+    assert ROBOT.name == "cob3"
+    assert PRESETS["cob3"]() == ROBOT
+    np.testing.assert_allclose(np.hypot(*ROBOT.positions.T), ROBOT.d_max, atol=1e-5)
+    # Front-left first, counter-clockwise.
+    np.testing.assert_array_equal(np.sign(ROBOT.positions), [[1, 1], [-1, 1], [-1, -1], [1, -1]])
+    assert not ROBOT.positions.flags.writeable
+
+
+def test_positions_are_a_readonly_copy():
+    pos = np.array([[0.3, 0.0], [-0.2, 0.2], [-0.2, -0.2]])
+    robot = Undercarriage.from_dict(three_wheeler().to_dict() | {"positions": pos})
+    pos[0, 0] = 99.0
+    assert robot.positions[0, 0] == 0.3
+    with pytest.raises(ValueError):
+        robot.positions[0, 0] = 1.0
+
+
+def test_dict_round_trip_is_json_able():
+    import json
+
+    for robot in (ROBOT, three_wheeler()):
+        d = json.loads(json.dumps(robot.to_dict()))
+        again = Undercarriage.from_dict(d)
+        assert again == robot
+        assert hash(again) == hash(robot)
+        assert again.to_dict() == robot.to_dict()
+    assert three_wheeler() != ROBOT
+
+
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        ({"positions": [[0.2, 0.1], [-0.2, 0.1]]}, "at least M = 3"),
+        ({"positions": [[0.2, 0.1, 0.0]] * 3}, r"shape \(M, 2\)"),
+        ({"positions": [[0.2, 0.1]] * 3}, "coincide"),
+        ({"positions": [[0.2, math.nan], [-0.2, 0.1], [0.0, -0.2]]}, "finite"),
+        ({"wheel_radius": math.nan}, "wheel_radius must be finite"),
+        ({"d_max": math.inf}, "d_max must be finite"),
+        ({"steer_rate_max": -1.0}, "steer_rate_max must be > 0"),
+        ({"drive_acc_max": 0.0}, "drive_acc_max must be > 0"),
+        ({"steer_offset": "0.02"}, "steer_offset must be a number"),
+        ({"name": ""}, "name"),
+        ({"wheel_base": 0.5}, "unknown key"),
+    ],
+)
+def test_bad_data_raises_config_error(change, match):
+    with pytest.raises(ConfigError, match=match):
+        Undercarriage.from_dict(ROBOT.to_dict() | change)
+
+
+def test_missing_key_and_non_mapping():
+    d = ROBOT.to_dict()
+    del d["d_max"]
+    with pytest.raises(ConfigError, match="missing key.*d_max"):
+        Undercarriage.from_dict(d)
+    with pytest.raises(ConfigError, match="table/dict"):
+        Undercarriage.from_dict([1, 2, 3])
+
+
+def test_negative_offset_and_coupling_allowed():
+    robot = Undercarriage.from_dict(ROBOT.to_dict() | {"steer_offset": -0.01})
+    assert robot.steer_offset == -0.01
+
+
+def test_three_wheeler_kinematics():
+    robot = three_wheeler()
+    assert robot.M == 3
+    assert robot.singular_points().shape == (6, 2)
+    assert robot.steering_angles(0.3, 0.2).shape == (3,)
+    beta, beta_dot, drive = robot.wheel_setpoints(0.5, 0.3, 0.2, 0.1, 0.1, np.zeros(3))
+    vx, vy, om, res = robot.forward_kinematics(beta, drive, beta_dot)
+    np.testing.assert_allclose(
+        (vx, vy, om), spherical_to_twist(0.5, 0.3, 0.2, robot.d_max), atol=1e-12
+    )
+    assert res < 1e-12
+
+
+# -- loading --------------------------------------------------------------------------------------
+
+
+def _to_toml(d: dict) -> str:
+    lines = []
+    for k, v in d.items():
+        if isinstance(v, str):
+            lines.append(f'{k} = "{v}"')
+        elif isinstance(v, list):
+            lines.append(f"{k} = [" + ", ".join(f"[{x!r}, {y!r}]" for x, y in v) + "]")
+        else:
+            lines.append(f"{k} = {v!r}")
+    return "\n".join(lines) + "\n"
+
+
+def test_load_preset_and_toml(tmp_path):
+    assert load_undercarriage("cob3") == ROBOT
+    path = tmp_path / "tri.toml"
+    path.write_text(_to_toml(three_wheeler().to_dict()))
+    assert load_undercarriage(str(path)) == three_wheeler()
+    assert load_undercarriage(path) == three_wheeler()
+
+
+def test_load_errors(tmp_path):
+    with pytest.raises(ConfigError, match="unknown robot 'nope'.*cob3"):
+        load_undercarriage("nope")
+    with pytest.raises(ConfigError, match="not found"):
+        load_undercarriage(str(tmp_path / "missing.toml"))
+    bad = tmp_path / "bad.toml"
+    bad.write_text("name = \n")
+    with pytest.raises(ConfigError, match="TOML"):
+        load_undercarriage(str(bad))
+    extra = tmp_path / "extra.toml"
+    extra.write_text(_to_toml(ROBOT.to_dict() | {"colour": "red"}))
+    with pytest.raises(ConfigError, match="extra.toml.*unknown key.*colour"):
+        load_undercarriage(str(extra))
