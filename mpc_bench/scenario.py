@@ -1,0 +1,677 @@
+"""Scenario files: scripted set-point sequences for the closed loop (SPEC §7).
+
+This module owns the scenario file format, its strict validation and the set of shipped
+scenarios in ``scenarios/*.toml``.  A scenario fixes the robot, the run length, the ICM speed
+limit ``x_max`` (eq. 21-22), the initial spherical twist and a time-ordered list of set points
+``(rho, phi, theta)``; the simulator asks :meth:`Scenario.setpoint_at` for the active one.
+
+File format (TOML, read with :mod:`tomllib`)::
+
+    name = "fig4_four_targets"   # optional; defaults to the file stem; shipped files: == stem
+    description = "..."          # required, non-empty: what the scenario tests and why
+    robot = "cob3"               # optional; preset name or path to a robot TOML file
+                                 #   (relative paths are relative to the scenario file)
+    duration = 10.0              # required, > 0 [s]
+    x_max = 3.14159              # optional ICM speed limit, > 0 [rad/s]; default pi
+    seed = 0                     # optional integer >= 0 for the generator; default 0
+
+    [initial]                    # optional; default rho, phi, theta = 0.3, 0.0, 0.0
+    rho = 0.3                    #   same two forms as a set point, without t
+    phi = 0.0
+    theta = 0.0
+
+    [[setpoints]]                # spherical form
+    t = 0.0                      # [s], >= 0 and < duration, strictly increasing
+    rho = 0.3                    # [m/s], >= 0
+    phi = 1.57                   # [rad], any finite value, wrapped to (-pi, pi]
+    theta = 0.9                  # [rad], in [-pi/2, pi/2]
+
+    [[setpoints]]                # twist form, converted with the robot's d_max (eq. 2)
+    t = 3.0
+    vx = 0.1                     # [m/s]
+    vy = 0.2                     # [m/s]
+    omega = 0.0                  # [rad/s]
+
+    [generator]                  # optional: seeded random set points ("joystick")
+    kind = "joystick_random"     # required; the only kind
+    hold_min = 0.5               # optional, > 0 [s]; default 0.5
+    hold_max = 2.0               # optional, >= hold_min [s]; default 2.0
+    rho = 0.3                    # optional [m/s], default 0.3; or rho_min and rho_max together
+    theta_max = 1.2              # optional, in [0, pi/2] [rad]; default 1.2
+    min_r = 0.0                  # optional, >= 0; default 0 (off): resample targets closer
+                                 #   than this normalised distance r_i (a = 0.5, b = 0.15,
+                                 #   Fig. 3) to a singular point of the robot
+    t_start = 0.0                # optional, in [0, duration) [s]; default 0
+
+Rules.  Every key, at any level, must be one of those listed (an unknown key is an error, not
+ignored).  Numbers are TOML integers or floats (booleans are not numbers) and must be finite.
+A set point gives *either* all of ``rho, phi, theta`` *or* all of ``vx, vy, omega``, never a mix;
+a zero twist has no direction, so a stop is written as ``rho = 0.0`` with the ``phi, theta`` to
+keep.  There must be at least one set point or a generator.  Generated set points start at
+``generator.t_start``, are held for uniform random times in ``[hold_min, hold_max]`` until
+``duration``, and draw ``phi`` uniform in [-pi, pi), ``theta`` uniform in
+``[-theta_max, theta_max]`` and ``rho`` uniform in ``[rho_min, rho_max]`` from
+``numpy.random.default_rng(seed)``; explicit set points may precede them (they must all come
+before ``t_start``).  Before the first set point the initial state is the set point.
+Every violation raises :class:`~mpc_bench.errors.ScenarioError` with one line naming the file,
+the key and the fix.
+
+Shipped scenarios live in :data:`SCENARIO_DIR` (``<repo>/scenarios``); the environment variable
+``MPC_BENCH_SCENARIOS`` points the suite at another folder.
+"""
+
+from __future__ import annotations
+
+import bisect
+import difflib
+import math
+import os
+import re
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, NoReturn
+
+import numpy as np
+
+from mpc_bench.errors import MpcBenchError, ScenarioError
+
+__all__ = [
+    "DEFAULT_SCENARIOS",
+    "SCENARIO_DIR",
+    "Scenario",
+    "SetPoint",
+    "joystick_random_setpoints",
+    "list_scenarios",
+    "load_scenario",
+    "parse_scenario",
+    "scenario_dir",
+]
+
+SCENARIO_DIR: Path = Path(__file__).resolve().parent.parent / "scenarios"
+"""Folder of the shipped scenario files; ``MPC_BENCH_SCENARIOS`` overrides it (see
+:func:`scenario_dir`)."""
+
+DEFAULT_SCENARIOS: tuple[str, ...] = ("fig4_four_targets", "fig5_singular_passes")
+"""The paper's two experiments (Fig. 4 and Fig. 5): the default of ``make bench``."""
+
+DEFAULT_ROBOT = "cob3"
+DEFAULT_X_MAX = math.pi  # [rad/s], paper Fig. 4 and Fig. 5
+DEFAULT_INITIAL = (0.3, 0.0, 0.0)  # (rho [m/s], phi [rad], theta [rad])
+
+# Normalisation of the distance to a singular point used by the generator's min_r (Fig. 3).
+_R_A, _R_B = 0.5, 0.15
+_MAX_RESAMPLES = 1000
+_COB3_D_MAX = 0.29908  # [m], SPEC §2; fallback only while mpc_bench.robot is unavailable
+_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
+_HALF_PI = math.pi / 2.0
+_TWO_PI = 2.0 * math.pi
+
+_TOP_KEYS = (
+    "name",
+    "description",
+    "robot",
+    "duration",
+    "x_max",
+    "seed",
+    "initial",
+    "setpoints",
+    "generator",
+)
+_SPHERICAL = ("rho", "phi", "theta")
+_TWIST = ("vx", "vy", "omega")
+_GENERATOR_KEYS = (
+    "kind",
+    "hold_min",
+    "hold_max",
+    "rho",
+    "rho_min",
+    "rho_max",
+    "theta_max",
+    "min_r",
+    "t_start",
+)
+_GENERATOR_KINDS = ("joystick_random",)
+
+
+@dataclass(frozen=True)
+class SetPoint:
+    """A set point of the spherical twist, active from time ``t`` on."""
+
+    t: float  #: start time [s]
+    rho: float  #: speed [m/s], >= 0
+    phi: float  #: direction of the linear velocity [rad], in (-pi, pi]
+    theta: float  #: share of rotation [rad], in [-pi/2, pi/2]
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario: robot, run length, speed limit, initial state and set points."""
+
+    name: str  #: identifier; the file stem for shipped scenarios
+    description: str  #: what the scenario tests and why
+    robot: str  #: robot preset name or absolute path of a robot file
+    duration: float  #: run length [s]
+    x_max: float  #: ICM speed limit [rad/s], eq. (21)-(22)
+    seed: int  #: seed of the generated set points (and of anything random in the run)
+    initial: tuple[float, float, float]  #: initial (rho [m/s], phi [rad], theta [rad])
+    setpoints: tuple[SetPoint, ...]  #: explicit and generated, strictly increasing in t
+    path: str | None = None  #: absolute path of the file it was read from, if any
+
+    def setpoint_at(self, t: float) -> SetPoint:
+        """The set point active at time ``t`` [s]: the last one with ``sp.t <= t``.
+
+        Before the first set point the initial state is returned as a set point at ``t = 0``.
+        """
+        i = bisect.bisect_right(self.setpoints, t, key=lambda sp: sp.t)
+        if i == 0:
+            return SetPoint(0.0, *self.initial)
+        return self.setpoints[i - 1]
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-data form (JSON/TOML friendly) for result records.
+
+        Generated set points appear as explicit ones; without ``path`` the dict is a valid
+        scenario for :func:`parse_scenario` and gives back an equal scenario.
+        """
+        rho, phi, theta = self.initial
+        return {
+            "name": self.name,
+            "description": self.description,
+            "robot": self.robot,
+            "duration": self.duration,
+            "x_max": self.x_max,
+            "seed": self.seed,
+            "initial": {"rho": rho, "phi": phi, "theta": theta},
+            "setpoints": [
+                {"t": sp.t, "rho": sp.rho, "phi": sp.phi, "theta": sp.theta}
+                for sp in self.setpoints
+            ],
+            "path": self.path,
+        }
+
+
+# --------------------------------------------------------------------------------------------
+# Finding and loading files
+
+
+def scenario_dir() -> Path:
+    """The folder of shipped scenarios: ``$MPC_BENCH_SCENARIOS`` if set, else SCENARIO_DIR."""
+    env = os.environ.get("MPC_BENCH_SCENARIOS")
+    return Path(env) if env else SCENARIO_DIR
+
+
+def list_scenarios() -> list[str]:
+    """Names (file stems) of the shipped scenarios, sorted."""
+    folder = scenario_dir()
+    if not folder.is_dir():
+        return []
+    return sorted(p.stem for p in folder.glob("*.toml") if p.is_file())
+
+
+def load_scenario(name_or_path: str | os.PathLike[str]) -> Scenario:
+    """Load and validate a shipped scenario by name, or a scenario file by path."""
+    if not isinstance(name_or_path, str | os.PathLike):
+        raise ScenarioError(
+            f"scenario must be a name or a path, got {type(name_or_path).__name__}; "
+            f"use one of: {', '.join(list_scenarios()) or '(none shipped)'}"
+        )
+    key = os.fspath(name_or_path)
+    path = Path(key)
+    if path.suffix == ".toml" or os.sep in key or "/" in key or path.is_file():
+        if not path.is_file():
+            raise ScenarioError(f"scenario file {key!r} not found; give an existing .toml file")
+        return _load_file(path, source=key)
+    shipped = scenario_dir() / f"{key}.toml"
+    if key and _NAME_RE.match(key) and shipped.is_file():
+        return _load_file(shipped, source=_display(shipped))
+    available = ", ".join(list_scenarios()) or "(none shipped)"
+    raise ScenarioError(
+        f"unknown scenario {key!r}; use one of: {available} (or the path to a .toml file)"
+    )
+
+
+def _display(path: Path) -> str:
+    """A short, openable form of a path for messages: relative to the cwd when inside it."""
+    try:
+        return str(path.resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
+
+
+def _load_file(path: Path, source: str) -> Scenario:
+    try:
+        with path.open("rb") as fh:
+            data = tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{source}: not valid TOML ({exc}); fix the syntax") from None
+    except OSError as exc:
+        raise ScenarioError(f"{source}: cannot read the file ({exc.strerror})") from None
+    resolved = path.resolve()
+    stem = path.stem
+    if "name" not in data:
+        data = {**data, "name": stem}
+    scenario = parse_scenario(data, source, base_dir=resolved.parent)
+    shipped_dir = scenario_dir().resolve()
+    if resolved.parent == shipped_dir and scenario.name != stem:
+        raise ScenarioError(
+            f"{source}: name = {scenario.name!r} differs from the file name; "
+            f"use name = {stem!r} or drop the key"
+        )
+    return replace(scenario, path=str(resolved))
+
+
+# --------------------------------------------------------------------------------------------
+# Validation
+
+
+def parse_scenario(
+    data: Mapping[str, Any], source: str = "<scenario>", *, base_dir: Path | None = None
+) -> Scenario:
+    """Validate a scenario given as a dict (the parsed TOML) and build the :class:`Scenario`.
+
+    ``source`` names the origin in error messages (a file path); relative robot paths are
+    resolved against ``base_dir`` (default: the working directory).  Raises
+    :class:`~mpc_bench.errors.ScenarioError` on the first problem found.
+    """
+    v = _Validator(source)
+    if not isinstance(data, Mapping):
+        raise ScenarioError(
+            f"{source}: a scenario must be a table of keys, got {type(data).__name__}"
+        )
+    v.keys(data, _TOP_KEYS, "")
+
+    name = data.get("name", None)
+    if name is None:
+        name = Path(source).stem if source and not source.startswith("<") else "scenario"
+    name = v.string(name, "name")
+    if not _NAME_RE.match(name):
+        raise ScenarioError(
+            f"{source}: name = {name!r} is not a valid name; use letters, digits, '_', '-', '.'"
+        )
+    if "description" not in data:
+        raise ScenarioError(
+            f"{source}: missing required key 'description'; add description = \"what it tests\""
+        )
+    description = v.string(data["description"], "description")
+    if "duration" not in data:
+        raise ScenarioError(f"{source}: missing required key 'duration'; add duration = 10.0 [s]")
+    duration = v.number(data["duration"], "duration", lo=0.0, lo_open=True)
+    x_max = v.number(data.get("x_max", DEFAULT_X_MAX), "x_max", lo=0.0, lo_open=True)
+    seed = v.integer(data.get("seed", 0), "seed", lo=0)
+
+    robot_name = v.string(data.get("robot", DEFAULT_ROBOT), "robot")
+    robot = _Robot(robot_name, v, base_dir)
+
+    if "initial" in data:
+        table = v.table(data["initial"], "initial")
+        initial = v.state(table, "initial", robot, allowed_extra=())
+    else:
+        initial = DEFAULT_INITIAL
+
+    explicit: list[SetPoint] = []
+    if "setpoints" in data:
+        raw = data["setpoints"]
+        if not isinstance(raw, list):
+            raise ScenarioError(
+                f"{source}: setpoints must be an array of tables; write each as [[setpoints]]"
+            )
+        for i, entry in enumerate(raw):
+            where = f"setpoints[{i}]"
+            table = v.table(entry, where)
+            if "t" not in table:
+                raise ScenarioError(f"{source}: {where} has no 't'; add t = <start time [s]>")
+            t = v.number(table["t"], f"{where}.t", lo=0.0)
+            if t >= duration:
+                raise ScenarioError(
+                    f"{source}: {where}.t = {t!r} is not before duration = {duration!r}; "
+                    f"use a time in [0, {duration!r}) or a longer duration"
+                )
+            rho, phi, theta = v.state(table, where, robot, allowed_extra=("t",))
+            if explicit and t <= explicit[-1].t:
+                word = "repeats" if t == explicit[-1].t else "is before"
+                raise ScenarioError(
+                    f"{source}: {where}.t = {t!r} {word} setpoints[{i - 1}].t = "
+                    f"{explicit[-1].t!r}; set point times must be strictly increasing"
+                )
+            explicit.append(SetPoint(t, rho, phi, theta))
+
+    generated: tuple[SetPoint, ...] = ()
+    if "generator" in data:
+        generated = _parse_generator(data["generator"], v, robot, duration, seed, explicit)
+
+    setpoints = tuple(explicit) + generated
+    if not setpoints:
+        raise ScenarioError(
+            f"{source}: no set points; add at least one [[setpoints]] table or a [generator]"
+        )
+    return Scenario(
+        name=name,
+        description=description,
+        robot=robot.ident,
+        duration=duration,
+        x_max=x_max,
+        seed=seed,
+        initial=initial,
+        setpoints=setpoints,
+        path=None,
+    )
+
+
+def _parse_generator(
+    raw: Any,
+    v: _Validator,
+    robot: _Robot,
+    duration: float,
+    seed: int,
+    explicit: list[SetPoint],
+) -> tuple[SetPoint, ...]:
+    g = v.table(raw, "generator")
+    v.keys(g, _GENERATOR_KEYS, "generator")
+    if "kind" not in g:
+        raise ScenarioError(f"{v.source}: generator has no 'kind'; add kind = \"joystick_random\"")
+    kind = v.string(g["kind"], "generator.kind")
+    if kind not in _GENERATOR_KINDS:
+        raise ScenarioError(
+            f"{v.source}: generator.kind = {kind!r} is unknown; use one of: "
+            f"{', '.join(_GENERATOR_KINDS)}"
+        )
+    hold_min = v.number(g.get("hold_min", 0.5), "generator.hold_min", lo=0.0, lo_open=True)
+    hold_max = v.number(g.get("hold_max", 2.0), "generator.hold_max", lo=0.0, lo_open=True)
+    if hold_max < hold_min:
+        raise ScenarioError(
+            f"{v.source}: generator.hold_max = {hold_max!r} is below generator.hold_min = "
+            f"{hold_min!r}; use hold_max >= hold_min"
+        )
+    has_range = "rho_min" in g or "rho_max" in g
+    if "rho" in g and has_range:
+        raise ScenarioError(
+            f"{v.source}: generator gives both rho and rho_min/rho_max; use either a fixed rho "
+            "or the range"
+        )
+    if has_range:
+        for k in ("rho_min", "rho_max"):
+            if k not in g:
+                raise ScenarioError(
+                    f"{v.source}: generator has rho_min/rho_max without '{k}'; give both"
+                )
+        rho_lo = v.number(g["rho_min"], "generator.rho_min", lo=0.0)
+        rho_hi = v.number(g["rho_max"], "generator.rho_max", lo=0.0)
+        if rho_hi < rho_lo:
+            raise ScenarioError(
+                f"{v.source}: generator.rho_max = {rho_hi!r} is below generator.rho_min = "
+                f"{rho_lo!r}; use rho_max >= rho_min"
+            )
+        rho: float | tuple[float, float] = (rho_lo, rho_hi)
+    else:
+        rho = v.number(g.get("rho", 0.3), "generator.rho", lo=0.0)
+    theta_max = v.number(g.get("theta_max", 1.2), "generator.theta_max", lo=0.0, hi=_HALF_PI)
+    min_r = v.number(g.get("min_r", 0.0), "generator.min_r", lo=0.0)
+    t_start = v.number(g.get("t_start", 0.0), "generator.t_start", lo=0.0)
+    if t_start >= duration:
+        raise ScenarioError(
+            f"{v.source}: generator.t_start = {t_start!r} is not before duration = "
+            f"{duration!r}; use a start time in [0, {duration!r})"
+        )
+    if explicit and explicit[-1].t >= t_start:
+        raise ScenarioError(
+            f"{v.source}: setpoints[{len(explicit) - 1}].t = {explicit[-1].t!r} is not before "
+            f"generator.t_start = {t_start!r}; explicit set points must precede the generated "
+            "ones, so raise t_start"
+        )
+    singular = robot.singular_points("generator.min_r") if min_r > 0.0 else None
+    try:
+        return joystick_random_setpoints(
+            seed,
+            duration,
+            hold_min,
+            hold_max,
+            rho,
+            theta_max,
+            t_start=t_start,
+            singular_points=singular,
+            min_r=min_r,
+        )
+    except ScenarioError as exc:
+        raise ScenarioError(f"{v.source}: {exc}") from None
+
+
+class _Validator:
+    """Typed reads of TOML values; every failure is one ScenarioError line naming the key."""
+
+    def __init__(self, source: str) -> None:
+        self.source = source
+
+    def fail(self, msg: str) -> NoReturn:
+        raise ScenarioError(f"{self.source}: {msg}")
+
+    def keys(self, table: Mapping[str, Any], allowed: tuple[str, ...], where: str) -> None:
+        unknown = [k for k in table if k not in allowed]
+        if unknown:
+            at = f" in {where}" if where else ""
+            close = difflib.get_close_matches(str(unknown[0]), allowed, n=1)
+            hint = f"did you mean {close[0]!r}? " if close else ""
+            self.fail(
+                f"unknown key {unknown[0]!r}{at}; {hint}allowed keys{at}: {', '.join(allowed)}"
+            )
+
+    def table(self, value: Any, where: str) -> Mapping[str, Any]:
+        if not isinstance(value, Mapping):
+            self.fail(
+                f"{where} must be a table, got {type(value).__name__} {value!r}; "
+                f"write it as [{where.split('[')[0]}] with key = value lines"
+            )
+        return value
+
+    def string(self, value: Any, key: str) -> str:
+        if not isinstance(value, str):
+            self.fail(f'{key} = {value!r} must be a string; quote it: {key} = "..."')
+        if not value.strip():
+            self.fail(f"{key} is empty; give a non-empty string")
+        return value
+
+    def number(
+        self,
+        value: Any,
+        key: str,
+        *,
+        lo: float | None = None,
+        hi: float | None = None,
+        lo_open: bool = False,
+    ) -> float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            self.fail(
+                f"{key} = {value!r} is a {type(value).__name__}, not a number; "
+                "write a plain number such as 1.0"
+            )
+        try:
+            x = float(value)
+        except OverflowError:
+            self.fail(f"{key} = {value!r} is too large; use a finite number")
+        if not math.isfinite(x):
+            self.fail(f"{key} = {x!r} is not finite; use a finite number")
+        if lo is not None and (x <= lo if lo_open else x < lo):
+            bound = "> " if lo_open else ">= "
+            self.fail(f"{key} = {x!r} is out of range; use a value {bound}{lo!r}")
+        if hi is not None and x > hi:
+            self.fail(f"{key} = {x!r} is out of range; use a value <= {hi!r}")
+        return x
+
+    def integer(self, value: Any, key: str, *, lo: int | None = None) -> int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            self.fail(f"{key} = {value!r} must be an integer; write e.g. {key} = 0")
+        if lo is not None and value < lo:
+            self.fail(f"{key} = {value!r} is out of range; use an integer >= {lo}")
+        return int(value)
+
+    def state(
+        self, table: Mapping[str, Any], where: str, robot: _Robot, allowed_extra: tuple[str, ...]
+    ) -> tuple[float, float, float]:
+        """(rho, phi, theta) from either the spherical or the twist form of ``table``."""
+        self.keys(table, allowed_extra + _SPHERICAL + _TWIST, where)
+        sph = [k for k in _SPHERICAL if k in table]
+        tw = [k for k in _TWIST if k in table]
+        if sph and tw:
+            self.fail(
+                f"{where} mixes the spherical form ({', '.join(sph)}) with the twist form "
+                f"({', '.join(tw)}); give either rho/phi/theta or vx/vy/omega"
+            )
+        if not sph and not tw:
+            self.fail(f"{where} has no set point values; give rho, phi, theta or vx, vy, omega")
+        form = _SPHERICAL if sph else _TWIST
+        missing = [k for k in form if k not in table]
+        if missing:
+            self.fail(f"{where} is missing {', '.join(missing)}; give all of {', '.join(form)}")
+        if sph:
+            rho = self.number(table["rho"], f"{where}.rho", lo=0.0)
+            phi = self.number(table["phi"], f"{where}.phi")
+            theta = self.number(table["theta"], f"{where}.theta")
+            if not -_HALF_PI <= theta <= _HALF_PI:
+                self.fail(
+                    f"{where}.theta = {theta!r} is outside [-pi/2, pi/2]; use a value in "
+                    f"[{-_HALF_PI:.4f}, {_HALF_PI:.4f}]"
+                )
+            return rho, _wrap(phi), theta
+        vx = self.number(table["vx"], f"{where}.vx")
+        vy = self.number(table["vy"], f"{where}.vy")
+        omega = self.number(table["omega"], f"{where}.omega")
+        if vx == 0.0 and vy == 0.0 and omega == 0.0:
+            self.fail(
+                f"{where}: vx = vy = omega = 0 has no direction; to stop, write rho = 0.0 "
+                "with the phi and theta to keep"
+            )
+        rho, phi, theta = robot.to_spherical(vx, vy, omega, where)
+        return rho, _wrap(phi), theta
+
+
+class _Robot:
+    """The scenario's robot, validated against ``mpc_bench.robot`` when that is importable."""
+
+    def __init__(self, name: str, v: _Validator, base_dir: Path | None) -> None:
+        self.v = v
+        self.module = _robot_module()
+        self._uc = None
+        candidate = Path(name)
+        if not candidate.is_absolute() and base_dir is not None:
+            candidate = base_dir / candidate
+        presets = getattr(self.module, "PRESETS", {DEFAULT_ROBOT: None})
+        if name in presets:
+            self.ident = name
+        elif candidate.is_file():
+            self.ident = str(candidate.resolve())
+        elif self.module is None:
+            self.ident = name  # cannot validate yet; the simulator will
+        else:
+            v.fail(
+                f"robot = {name!r} is neither a preset ({', '.join(sorted(presets))}) nor an "
+                "existing robot file; use a preset name or a path to a robot TOML file"
+            )
+
+    def _undercarriage(self, key: str):
+        if self._uc is None:
+            if self.module is None:
+                self.v.fail(
+                    f"{key} needs mpc_bench.robot, which is not importable; fix the installation"
+                )
+            try:
+                self._uc = self.module.load_undercarriage(self.ident)
+            except MpcBenchError as exc:
+                self.v.fail(f"robot = {self.ident!r}: {exc}")
+        return self._uc
+
+    def d_max(self, key: str) -> float:
+        if self.module is None and self.ident == DEFAULT_ROBOT:
+            return _COB3_D_MAX
+        return float(self._undercarriage(key).d_max)
+
+    def to_spherical(self, vx: float, vy: float, omega: float, key: str):
+        d_max = self.d_max(key)
+        if self.module is not None:
+            rho, phi, theta = self.module.twist_to_spherical(vx, vy, omega, d_max)
+            return float(rho), float(phi), float(theta)
+        w = omega * d_max
+        v_lin = math.hypot(vx, vy)
+        return math.hypot(v_lin, w), math.atan2(vy, vx), math.atan2(w, v_lin)
+
+    def singular_points(self, key: str) -> np.ndarray:
+        return np.asarray(self._undercarriage(key).singular_points(), dtype=float)
+
+
+def _robot_module():
+    """``mpc_bench.robot`` if importable, else None (it is imported lazily on purpose)."""
+    try:
+        import mpc_bench.robot as robot
+    except ModuleNotFoundError as exc:
+        if exc.name == "mpc_bench.robot":
+            return None
+        raise
+    return robot
+
+
+def _wrap(a: float) -> float:
+    """Wrap an angle to (-pi, pi]; values in range are returned unchanged."""
+    if -math.pi < a <= math.pi:
+        return a
+    w = a + _TWO_PI * math.floor((math.pi - a) / _TWO_PI)
+    if w > math.pi:
+        w -= _TWO_PI
+    elif w <= -math.pi:
+        w += _TWO_PI
+    return w
+
+
+# --------------------------------------------------------------------------------------------
+# Generated set points
+
+
+def joystick_random_setpoints(
+    seed: int,
+    duration: float,
+    hold_min: float,
+    hold_max: float,
+    rho: float | tuple[float, float] = 0.3,
+    theta_max: float = 1.2,
+    *,
+    t_start: float = 0.0,
+    singular_points: np.ndarray | None = None,
+    min_r: float = 0.0,
+) -> tuple[SetPoint, ...]:
+    """Seeded random set points held for random times, as from a joystick.
+
+    From ``t_start`` until ``duration`` [s]: each set point is held for a time uniform in
+    ``[hold_min, hold_max]`` [s]; ``phi`` is uniform in [-pi, pi), ``theta`` uniform in
+    ``[-theta_max, theta_max]``, ``rho`` fixed or uniform in ``rho = (lo, hi)`` [m/s].  With
+    ``min_r > 0`` a target closer than ``min_r`` (normalised distance ``r_i`` with a = 0.5,
+    b = 0.15, Fig. 3) to any row of ``singular_points`` (shape (K, 2), (phi, theta)) is drawn
+    again.  ``numpy.random.default_rng(seed)`` drives everything: same arguments, same result.
+    """
+    if not (0.0 < hold_min <= hold_max) or not math.isfinite(hold_max):
+        raise ScenarioError(f"need 0 < hold_min <= hold_max, got {hold_min!r}, {hold_max!r}")
+    rho_lo, rho_hi = (rho, rho) if np.isscalar(rho) else rho
+    if min_r > 0.0 and singular_points is None:
+        raise ScenarioError("min_r > 0 needs the robot's singular points")
+    rng = np.random.default_rng(seed)
+    out: list[SetPoint] = []
+    t = float(t_start)
+    while t < duration:
+        for _ in range(_MAX_RESAMPLES):
+            phi = float(rng.uniform(-math.pi, math.pi))
+            theta = float(rng.uniform(-theta_max, theta_max))
+            if min_r <= 0.0 or _min_distance(phi, theta, singular_points) >= min_r:
+                break
+        else:
+            raise ScenarioError(
+                f"generator found no target with r_i >= min_r = {min_r!r} in "
+                f"{_MAX_RESAMPLES} draws; lower min_r or raise theta_max"
+            )
+        r = float(rng.uniform(rho_lo, rho_hi))
+        out.append(SetPoint(t, r, _wrap(phi), theta))
+        t += float(rng.uniform(hold_min, hold_max))
+    return tuple(out)
+
+
+def _min_distance(phi: float, theta: float, points: np.ndarray) -> float:
+    """Smallest normalised distance r_i from (phi, theta) to the singular points (Fig. 3)."""
+    dphi = (phi - points[:, 0] + math.pi) % _TWO_PI - math.pi
+    return float(np.min(np.hypot(dphi / _R_A, (theta - points[:, 1]) / _R_B)))
