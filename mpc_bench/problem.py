@@ -25,6 +25,7 @@ from dataclasses import asdict, dataclass, fields
 import numpy as np
 
 from .errors import ConfigError
+from .robot import wrap_angle
 
 POTENTIALS = ("smoothed", "original")
 
@@ -33,9 +34,13 @@ POTENTIALS = ("smoothed", "original")
 POLE_BAND = 0.05
 
 
-def wrap_angle(a):
-    """Wrap to (-π, π]; ceil-based (cheaper than atan2(sin, cos), SOLVER_NOTES)."""
-    return a - 2.0 * np.pi * np.ceil((np.asarray(a) - np.pi) / (2.0 * np.pi))
+def _wrap_fast(a):
+    """Wrap to (-π, π] up to one rounding at the interval ends: the hot-path wrap of Δφ.
+
+    Cheaper than :func:`mpc_bench.robot.wrap_angle` (no end fix-ups, ~20 % of a PMP iteration);
+    the ends never matter here because every potential vanishes for |Δφ| > a·r0 < π (SPEC §4).
+    """
+    return a - 2.0 * np.pi * np.ceil((a - np.pi) * (0.5 / np.pi))
 
 
 @dataclass(frozen=True)
@@ -52,10 +57,11 @@ class ProblemConfig:
       100 times too small (SOLVER_NOTES);
     - ``r`` = 10: R = r·I; sqrt(r/q33) ≈ 0.22 s is the time constant of velocity tracking,
       inside the 0.32 s horizon;
-    - ``mu`` = 100: the potentials have to compete with the tracking term (q33 · 1 (rad/s)² per
-      stage) to bend the predicted path around the r0 ellipses at x_max = π; with μ = 2 the ICM
-      passes the singular points at r ≈ 0.5, with μ = 100 at r ≈ 0.9, and K = 0.065 still
-      converges (μ ≥ 200 starts to show local minima on the far side of a singular point).
+    - ``mu`` = 300: the potentials have to compete with the tracking term (q33 · 1 (rad/s)² per
+      stage) to bend the predicted path around the r0 ellipses at x_max = π.  Measured in closed
+      loop with `pmp` (README, "Default weights"): μ = 100 lets the ICM pass the Fig. 5
+      singular points at r ≈ 0.34, μ = 300 at r ≈ 0.9; μ ≥ 1000 makes K = 0.065 diverge at
+      some steps deep inside a potential (the gradient ∝ μ/b² is too steep for a fixed K).
     """
 
     dt: float = 0.02  #: control period and MPC step [s]
@@ -64,7 +70,7 @@ class ProblemConfig:
     q33: float = 200.0  #: weight on the φ̇ tracking error
     q44: float = 200.0  #: weight on the θ̇ tracking error
     r: float = 10.0  #: R = r·I, weight on the input (ICM acceleration)
-    mu: float = 100.0  #: scale μ of the repulsive potentials, eq. (13)
+    mu: float = 300.0  #: scale μ of the repulsive potentials, eq. (13)
     r0: float = 1.4  #: influence radius of the potentials (normalised), eq. (13)
     a: float = 0.5  #: φ half-axis of the normalised distance, eq. (14) [rad]
     b: float = 0.15  #: θ half-axis of the normalised distance, eq. (14) [rad]
@@ -185,6 +191,10 @@ class Problem:
         self._qv = np.array([cfg.q33, cfg.q44])
         self._rdiag = np.array([cfg.r, cfg.r])
         self._inv_r0 = 1.0 / cfg.r0
+        # hot-path copies: singular-point coordinates as rows, scaled by 1/a and 1/b
+        self._Cphi = C[:, 0][None, :]
+        self._Cth_b = (C[:, 1] / cfg.b)[None, :]
+        self._gz = np.empty((2 * N, 2))
 
     # ------------------------------------------------------------------ trajectory
     def free_response(self, x0) -> np.ndarray:
@@ -205,7 +215,7 @@ class Problem:
     # ------------------------------------------------------------------ potentials
     def _deltas(self, P):
         D = P[..., None, :] - self.C  # (..., 2M, 2)
-        D[..., 0] = wrap_angle(D[..., 0])
+        D[..., 0] = _wrap_fast(D[..., 0])
         return D
 
     def normalised_distance(self, phi_theta) -> np.ndarray:
@@ -305,6 +315,36 @@ class Problem:
         grad += U * self._rdiag
         J = 0.5 * float((U * U * self._rdiag).sum()) + 0.5 * float((ev * gz[N:]).sum())
         return J + float(Jp.sum()), grad
+
+    def grad_z(self, Z0, xdot_d, U) -> np.ndarray:
+        """∂J/∂U only (no cost), given Z0: the inner loop of the PMP controller.
+
+        The same numbers as :meth:`cost_grad_z` for the controller's own potential, with the
+        arithmetic arranged on (N, 2M) arrays in normalised units to save numpy calls.
+        """
+        cfg = self.cfg
+        N = cfg.N
+        Z = Z0 + self.G @ U
+        # normalised offsets to every singular point: (N, 2M)
+        dx = _wrap_fast(Z[:N, 0:1] - self._Cphi) * (1.0 / cfg.a)
+        dy = Z[:N, 1:2] * (1.0 / cfg.b) - self._Cth_b
+        r2 = dx * dx + dy * dy
+        if cfg.potential == "original":
+            inv_r = 1.0 / np.sqrt(r2)
+            w = np.maximum(inv_r - self._inv_r0, 0.0)
+            c = (-2.0 * cfg.mu) * w * inv_r**3
+        else:
+            inv_rho = 1.0 / np.sqrt(r2 + cfg.eps**2)
+            w = np.maximum(inv_rho - self._inv_r0, 0.0)
+            wd = 1.0 / (w + cfg.delta)
+            c = (-cfg.mu) * (w * w * (2.0 * w + 3.0 * cfg.delta)) * (wd * wd * inv_rho**3)
+        gz = self._gz
+        gz[:N, 0] = (c * dx).sum(1) * (1.0 / cfg.a)
+        gz[:N, 1] = (c * dy).sum(1) * (1.0 / cfg.b)
+        np.multiply(Z[N:] - xdot_d, self._qv, out=gz[N:])
+        grad = self.GT @ gz
+        grad += U * self._rdiag
+        return grad
 
     def gradient_costate(self, x0, xdot_d, U, kind: str | None = None) -> np.ndarray:
         """∂J/∂U by the PMP costate recursion, eq. (16), (17), (24); a loop over k (reference).

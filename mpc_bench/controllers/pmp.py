@@ -42,8 +42,7 @@ class PMPController(Controller):
         J_warm, g = pr.cost_grad_z(Z0, xdot_d, warm)
         U = warm - self.K * g
         for _ in range(self.iterations - 1):
-            _, g = pr.cost_grad_z(Z0, xdot_d, U)
-            U -= self.K * g
+            U -= self.K * pr.grad_z(Z0, xdot_d, U)
         cost = self.smoothed_cost(x0, xdot_d, U)
         limit = self.diverge_factor * max(abs(J_warm), 1.0)
         if not (np.isfinite(U).all() and math.isfinite(cost)) or cost > limit:

@@ -1,0 +1,223 @@
+"""The benchmark cost in CasADi symbolics, and the IPOPT NLPs built on it (SPEC §4).
+
+Owns one translation: :meth:`mpc_bench.problem.Problem.cost` written as a CasADi ``SX``
+expression with the same dynamics (eq. 9), the same floor-type angle wrap
+``a - 2π·ceil((a - π)/(2π))`` and the same ``fmax(0, ·)`` clip of the potentials, so that IPOPT
+minimises exactly the cost every optimality gap is measured on (tests check the two agree to
+rounding, and that CasADi's AD gradient equals :meth:`Problem.cost_grad`).  On top of it,
+:func:`build_ipopt_nlp` builds one parametric NLP, p = (x_0, ẋ_d), in single shooting (decision U)
+or multiple shooting (decision U and x_1..x_N, dynamics as equalities): built once, solved every
+control step.  Used by the ``ipopt`` controller and by :mod:`mpc_bench.reference`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from .errors import ConfigError
+from .problem import ProblemConfig
+
+SHOOTINGS = ("single", "multiple")
+
+#: Number of parameters: x_0 (4) then ẋ_d (2).
+N_PARAM = 6
+
+
+def _wrap(a):
+    """Wrap to (-π, π], the formula of :func:`mpc_bench.problem.wrap_angle` (derivative 1)."""
+    return a - 2.0 * math.pi * ca.ceil((a - math.pi) / (2.0 * math.pi))
+
+
+def potential_expr(cfg: ProblemConfig, C: np.ndarray, phi, theta, kind: str = "smoothed"):
+    """Σ_i J_i(φ, θ) over the singular points C (2M, 2): eq. (13) or the smoothed form of §4."""
+    inv_a2, inv_b2, inv_r0 = 1.0 / cfg.a**2, 1.0 / cfg.b**2, 1.0 / cfg.r0
+    total = 0
+    for phi_i, theta_i in np.asarray(C, dtype=float):
+        dphi = _wrap(phi - float(phi_i))
+        dtheta = theta - float(theta_i)
+        r2 = dphi * dphi * inv_a2 + dtheta * dtheta * inv_b2
+        if kind == "original":
+            w = ca.fmax(0.0, 1.0 / ca.sqrt(r2) - inv_r0)
+            total += cfg.mu * w * w
+        elif kind == "smoothed":
+            w = ca.fmax(0.0, 1.0 / ca.sqrt(r2 + cfg.eps**2) - inv_r0)
+            total += cfg.mu * w**3 / (w + cfg.delta)
+        else:
+            raise ConfigError(f"potential = {kind!r} is unknown; use smoothed or original")
+    return total
+
+
+def step_expr(cfg: ProblemConfig, x, u):
+    """x_{k+1} = f(x_k, u_k), eq. (9) with c1 = c2 = 1."""
+    dt = cfg.dt
+    return ca.vertcat(
+        x[0] + x[2] * dt + 0.5 * dt * dt * u[0],
+        x[1] + x[3] * dt + 0.5 * dt * dt * u[1],
+        x[2] + u[0] * dt,
+        x[3] + u[1] * dt,
+    )
+
+
+def stage_cost_expr(cfg, C, x, xdot_d, kind: str = "smoothed"):
+    """ℓ(x_k) for k = 1..N: velocity tracking (q33, q44) plus the potentials; eq. (10)-(11)."""
+    ev0 = x[2] - xdot_d[0]
+    ev1 = x[3] - xdot_d[1]
+    track = 0.5 * cfg.q33 * ev0 * ev0 + 0.5 * cfg.q44 * ev1 * ev1
+    return track + potential_expr(cfg, C, x[0], x[1], kind)
+
+
+def input_cost_expr(cfg, u):
+    """½ uᵀ R u, eq. (12)."""
+    return 0.5 * cfg.r * (u[0] * u[0] + u[1] * u[1])
+
+
+def cost_expr(cfg: ProblemConfig, C, x0, xdot_d, U, kind: str = "smoothed"):
+    """J(U) of SPEC §4 by forward simulation; ``U`` is (N, 2) symbolic, rows u_k."""
+    x = x0
+    J = 0
+    for k in range(cfg.N):
+        u = U[k, :].T
+        J += input_cost_expr(cfg, u)
+        x = step_expr(cfg, x, u)
+        J += stage_cost_expr(cfg, C, x, xdot_d, kind)
+    return J
+
+
+def cost_function(cfg: ProblemConfig, C, kind: str = "smoothed", *, with_grad: bool = False):
+    """CasADi Function ``(x0 (4), xdot_d (2), U (N, 2)) -> J`` (and ``dJ/dU (N, 2)`` by AD)."""
+    x0 = ca.SX.sym("x0", 4)
+    xd = ca.SX.sym("xdot_d", 2)
+    U = ca.SX.sym("U", cfg.N, 2)
+    J = cost_expr(cfg, C, x0, xd, U, kind)
+    if with_grad:
+        return ca.Function("J_grad", [x0, xd, U], [J, ca.gradient(J, U)])
+    return ca.Function("J", [x0, xd, U], [J])
+
+
+def tolerance_options(tol: float) -> dict[str, Any]:
+    """IPOPT termination options for one tolerance level, kept consistent with each other.
+
+    ``tol`` bounds IPOPT's scaled NLP error; the constraint violation (the multiple-shooting
+    dynamics) gets the same bound; the "acceptable" fallback (taken after 15 iterations stuck)
+    is one decade looser.
+    """
+    tol = float(tol)
+    if not (tol > 0 and math.isfinite(tol)):
+        raise ConfigError(f"IPOPT tolerance {tol!r} must be a finite number > 0")
+    return {
+        "ipopt.tol": tol,
+        "ipopt.constr_viol_tol": tol,
+        "ipopt.acceptable_tol": 10.0 * tol,
+        "ipopt.acceptable_constr_viol_tol": 10.0 * tol,
+    }
+
+
+@dataclass
+class IpoptNLP:
+    """One parametric NLP and its layout.  Decision w = (vec U, [x_1 … x_N]) with vec U = U.ravel().
+
+    In single shooting w = vec U and there are no constraints; in multiple shooting w also holds
+    the states x_1..x_N (4 each, after the 2N inputs) and g holds the N dynamics defects
+    x_{k+1} - f(x_k, u_k) (x_0 is the parameter), 4 each, all with lbg = ubg = 0.
+    """
+
+    solver: ca.Function
+    shooting: str
+    N: int
+    n_w: int
+    n_g: int
+
+    def pack(self, U: np.ndarray, X: np.ndarray | None = None) -> np.ndarray:
+        """w from U (N, 2) and, in multiple shooting, the states x_1..x_N (N, 4)."""
+        if self.shooting == "single":
+            return np.ascontiguousarray(U, dtype=float).ravel()
+        return np.concatenate([np.ravel(U), np.ravel(X)])
+
+    def unpack(self, w) -> tuple[np.ndarray, np.ndarray | None]:
+        """(U (N, 2), states x_1..x_N (N, 4) or None in single shooting) from w."""
+        w = np.asarray(w, dtype=float).ravel()
+        U = w[: 2 * self.N].reshape(self.N, 2)
+        if self.shooting == "single":
+            return U, None
+        return U, w[2 * self.N :].reshape(self.N, 4)
+
+    def shift_lam_x(self, lam: np.ndarray) -> np.ndarray:
+        """Bound multipliers shifted by one stage, like the primal warm start."""
+        out = _shift_blocks(lam[: 2 * self.N], 2)
+        if self.shooting == "single":
+            return out
+        return np.concatenate([out, _shift_blocks(lam[2 * self.N :], 4)])
+
+    def shift_lam_g(self, lam: np.ndarray) -> np.ndarray:
+        """Dynamics multipliers (the costates of eq. 16) shifted by one stage."""
+        return _shift_blocks(lam, 4) if self.n_g else lam
+
+
+def _shift_blocks(v: np.ndarray, block: int) -> np.ndarray:
+    """Drop the first block of ``v``, repeat the last one (receding horizon)."""
+    out = np.empty_like(v)
+    if v.size == 0:
+        return out
+    out[:-block] = v[block:]
+    out[-block:] = v[-block:]
+    return out
+
+
+def build_ipopt_nlp(
+    cfg: ProblemConfig,
+    C,
+    shooting: str = "multiple",
+    tol: float = 1e-6,
+    *,
+    max_iter: int = 3000,
+    warm_start: bool = True,
+    options: dict[str, Any] | None = None,
+) -> IpoptNLP:
+    """IPOPT on the *smoothed* cost of SPEC §4 with p = (x_0, ẋ_d); silent, timed, never raising.
+
+    ``warm_start`` sets ``warm_start_init_point`` so IPOPT takes the given duals (lam_x0, lam_g0)
+    as well as the primal start.  The Hessian is exact (the smoothed potential is C²).
+    ``options`` are extra ``nlpsol`` options merged last (e.g. ``{"ipopt.max_iter": 2}``).
+    """
+    if shooting not in SHOOTINGS:
+        raise ConfigError(f"shooting = {shooting!r} is unknown; use single or multiple")
+    N = cfg.N
+    p = ca.SX.sym("p", N_PARAM)
+    x0, xd = p[:4], p[4:]
+    Uw = ca.SX.sym("U", 2 * N)
+    Um = ca.reshape(Uw, 2, N)  # column k is u_k; matches numpy U.ravel() (row-major)
+    if shooting == "single":
+        J = cost_expr(cfg, C, x0, xd, Um.T)
+        w, g = Uw, ca.SX(0, 1)
+    else:
+        Xw = ca.SX.sym("X", 4 * N)
+        Xm = ca.reshape(Xw, 4, N)  # column k is x_{k+1}
+        J = 0
+        defects = []
+        x_prev = x0
+        for k in range(N):
+            u, x = Um[:, k], Xm[:, k]
+            J += input_cost_expr(cfg, u) + stage_cost_expr(cfg, C, x, xd)
+            defects.append(x - step_expr(cfg, x_prev, u))
+            x_prev = x
+        w, g = ca.vertcat(Uw, Xw), ca.vertcat(*defects)
+    opts: dict[str, Any] = {
+        "print_time": False,
+        "record_time": True,
+        "error_on_fail": False,
+        "ipopt.print_level": 0,
+        "ipopt.sb": "yes",
+        "ipopt.max_iter": int(max_iter),
+        "ipopt.hessian_approximation": "exact",
+        **tolerance_options(tol),
+    }
+    if warm_start:
+        opts["ipopt.warm_start_init_point"] = "yes"
+    opts.update(options or {})
+    solver = ca.nlpsol(f"ipopt_{shooting}", "ipopt", {"x": w, "p": p, "f": J, "g": g}, opts)
+    return IpoptNLP(solver, shooting, N, int(w.numel()), int(g.numel()))

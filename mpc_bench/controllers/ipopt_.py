@@ -1,0 +1,152 @@
+"""``ipopt``: CasADi ``nlpsol`` with IPOPT on the smoothed cost of SPEC §4 (the exact reference).
+
+The NLP (:func:`mpc_bench.casadi_model.build_ipopt_nlp`) is built once with parameters
+p = (x_0, ẋ_d); each control step only calls it.  Setting ``shooting`` picks single shooting
+(decision U, unconstrained) or multiple shooting (decision U and x_1..x_N, the dynamics as
+equalities, the default); setting ``tol`` picks a profile of :data:`TOL_PROFILES`.  Each step is
+warm-started from the previous solution shifted by one stage, primal *and* dual (``lam_x0``,
+``lam_g0``, IPOPT ``warm_start_init_point``).  IPOPT always minimises the smoothed cost: the
+``potential`` setting is ignored here, because the original potential is neither C² nor finite.
+
+IPOPT's ``return_status`` is mapped by :func:`map_status`; on a failed step (or an exception
+inside CasADi, or a non-finite iterate) the step returns the shifted previous plan, which also
+becomes the next warm start, with its duals cleared.  ``solver_time_s`` is IPOPT's own
+``t_wall_total``; the wall time of the whole call is taken by :meth:`Controller.step`.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from ..casadi_model import N_PARAM, build_ipopt_nlp
+from ..errors import ConfigError
+from .base import Controller, StepResult, shift_plan
+
+#: Named IPOPT tolerance profiles (setting ``tol``): IPOPT ``tol`` and ``constr_viol_tol``;
+#: ``acceptable_tol`` is one decade looser (:func:`mpc_bench.casadi_model.tolerance_options`).
+TOL_PROFILES: dict[str, float] = {"low": 1e-3, "mid": 1e-6, "high": 1e-9}
+
+#: IPOPT iteration cap per control step; warm-started steps need a handful.
+MAX_ITER = 100
+
+#: IPOPT return_status -> common status of :data:`mpc_bench.controllers.base.STATUSES`.
+_STATUS_MAP = {
+    "Solve_Succeeded": "ok",
+    "Solved_To_Acceptable_Level": "ok",
+    "Maximum_Iterations_Exceeded": "max_iter",
+}
+
+
+def map_status(return_status: str) -> str:
+    """ "ok" for Solve_Succeeded / Solved_To_Acceptable_Level, "max_iter" for
+    Maximum_Iterations_Exceeded, "failed" for anything else."""
+    return _STATUS_MAP.get(return_status, "failed")
+
+
+class IpoptController(Controller):
+    name = "ipopt"
+    description = (
+        "CasADi nlpsol + IPOPT on the smoothed cost: single/multiple shooting, "
+        "primal-dual warm start, tolerance profiles"
+    )
+    scopes = ("ipopt",)
+
+    def __init__(self, settings: dict[str, Any], robot, *, options: dict[str, Any] | None = None):
+        """``options``: extra ``nlpsol`` options merged over the defaults (experiments, tests)."""
+        self._extra_options = dict(options or {})
+        super().__init__(settings, robot)
+
+    def _build(self) -> None:
+        self.shooting = str(self.settings.get("shooting", "multiple"))
+        profile = str(self.settings.get("tol", "mid"))
+        if profile not in TOL_PROFILES:
+            raise ConfigError(f"setting tol = {profile!r} is not one of: {', '.join(TOL_PROFILES)}")
+        self.tol_profile = profile
+        self.tol = TOL_PROFILES[profile]
+        self.nlp = build_ipopt_nlp(
+            self.cfg,
+            self.eval_problem.C,
+            self.shooting,
+            self.tol,
+            max_iter=MAX_ITER,
+            warm_start=True,
+            options=self._extra_options,
+        )
+        self._solver = self.nlp.solver
+        self._zeros_g = np.zeros(self.nlp.n_g)
+        self._p = np.empty(N_PARAM)
+
+    def _reset(self) -> None:
+        N = self.cfg.N
+        self._U = np.zeros((N, 2))
+        self._X = None  # states x_1..x_N of the previous plan (multiple shooting)
+        self._lam_x = np.zeros(self.nlp.n_w)
+        self._lam_g = np.zeros(self.nlp.n_g)
+
+    def _warm_states(self, x0, U_warm) -> np.ndarray:
+        """Shifted previous states x_2..x_N plus f(x_N, u_{N-1}); predicted ones after reset."""
+        if self._X is None:
+            return self.eval_problem.predict(x0, U_warm)[1:]
+        X = np.empty_like(self._X)
+        X[:-1] = self._X[1:]
+        A, B = self.eval_problem.A, self.eval_problem.B
+        X[-1] = A @ self._X[-1] + B @ U_warm[-1]
+        return X
+
+    def _solve(self, x0, target, xdot_d) -> StepResult:
+        nlp = self.nlp
+        U_warm = shift_plan(self._U)
+        X_warm = self._warm_states(x0, U_warm) if nlp.shooting == "multiple" else None
+        self._p[:4] = x0
+        self._p[4:] = xdot_d
+        args = {
+            "x0": nlp.pack(U_warm, X_warm),
+            "p": self._p,
+            "lam_x0": nlp.shift_lam_x(self._lam_x),
+        }
+        if nlp.n_g:
+            args.update(lbg=self._zeros_g, ubg=self._zeros_g, lam_g0=nlp.shift_lam_g(self._lam_g))
+        raw, iters, t_solver, sol = "unknown", 0, math.nan, None
+        try:
+            sol = self._solver(**args)
+            stats = self._solver.stats()
+            raw = str(stats.get("return_status", "unknown"))
+            iters = int(stats.get("iter_count", 0))
+            t_solver = float(stats.get("t_wall_total", math.nan))
+        except Exception as exc:  # noqa: BLE001 - a solver failure is a recorded step, never a crash
+            raw = f"exception: {type(exc).__name__}: {exc}"
+        status = map_status(raw)
+        U = X = None
+        if sol is not None and status != "failed":
+            w = np.asarray(sol["x"], dtype=float).ravel()
+            U, X = nlp.unpack(w)
+            lam_x = np.asarray(sol["lam_x"], dtype=float).ravel()
+            lam_g = np.asarray(sol["lam_g"], dtype=float).ravel()
+            if not (np.isfinite(w).all() and np.isfinite(lam_x).all() and np.isfinite(lam_g).all()):
+                status, U = "failed", None
+        info = {"solver_status": raw, "shooting": nlp.shooting, "tol": self.tol_profile}
+        if U is None:
+            # Defined fallback (SPEC §11): the shifted previous plan, duals forgotten.
+            U = U_warm
+            self._X = None
+            self._lam_x = np.zeros(nlp.n_w)
+            self._lam_g = np.zeros(nlp.n_g)
+            info["fallback"] = "shifted previous plan"
+        else:
+            self._X = X
+            self._lam_x, self._lam_g = lam_x, lam_g
+        self._U = U
+        return StepResult(
+            u=U[0].copy(),
+            status=status,
+            iterations=iters,
+            cost=self.smoothed_cost(x0, xdot_d, U),
+            xdot_d=xdot_d,
+            U=U,
+            X=self.eval_problem.predict(x0, U),
+            solver_time_s=t_solver,
+            info=info,
+        )

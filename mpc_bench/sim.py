@@ -1,0 +1,259 @@
+"""Closed-loop simulation of the robot under one controller and one scenario (SPEC §6).
+
+One control step, top to bottom (:meth:`ClosedLoop.run`):
+
+1. the controller gets x_0 = (measured φ, θ 10 ms late, its own φ̇, θ̇) and the active set point,
+   and returns u_0;
+2. over the next period the commanded ICM follows eq. (9) with u_0 held, and ρ follows its
+   set point through the second-order filter of ``[PotFieldCtrl]``;
+3. at every 1 ms plant step the commanded (ρ, φ, θ, φ̇, θ̇) becomes wheel set points (angle,
+   steering rate, compensated drive rate, §3); each wheel module tracks them within its rate
+   and acceleration limits, which is what breaks the wheels' synchronicity;
+4. forward kinematics of the actual wheel states gives the actual twist and the fighting
+   residual; its spherical form is the measurement, delivered ``delay`` later.
+
+Documented choices (README, "Closed loop"):
+
+- wheel modules are rate- and acceleration-limited servos: steering rate command
+  β̇_sp + ``STEER_GAIN``·(β_sp − β), drive rate command = the compensated motor rate for the
+  *actual* steering rate; both clipped to the rate limit and slewed within the acceleration limit;
+- wheel set points of one period are computed in one vectorised call, the nearest branch taken
+  relative to the set point at the start of the period;
+- when the measured ρ is below ``RHO_HOLD`` the controller keeps its own (φ, θ) (both undefined);
+- θ of x_0 is clipped to [−π/2, π/2] (the spherical form has no θ beyond the poles);
+- if the controller raises, the step is recorded as ``failed`` and u = 0 is applied (the ICM
+  keeps its velocity); if it returns a non-finite u the same happens.
+
+A run is deterministic: nothing here depends on wall time except the recorded timing columns.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .robot import twist_to_spherical, wrap_angle
+
+#: steering position gain of the wheel-module servo [1/s]
+STEER_GAIN = 30.0
+#: below this measured ρ [m/s] the measured (φ, θ) are undefined: the controller keeps its own
+RHO_HOLD = 1e-3
+#: when the commanded steering rate is above this fraction of the limit the wheel is "at limit"
+LIMIT_FRACTION = 0.999
+
+
+@dataclass
+class Trace:
+    """Everything a run produced.  Step arrays have length S (control steps), plant arrays P."""
+
+    # per control step
+    t: np.ndarray  #: (S,) time of the step [s]
+    target: np.ndarray  #: (S, 3) active set point (ρ, φ, θ)
+    setpoint_index: np.ndarray  #: (S,) index of the active set point (-1: initial)
+    meas: np.ndarray  #: (S, 3) measured (ρ, φ, θ) as the controller saw it (delayed)
+    x0: np.ndarray  #: (S, 4) MPC state given to the controller
+    xdot_d: np.ndarray  #: (S, 2) held desired velocity
+    u: np.ndarray  #: (S, 2) applied input
+    U: np.ndarray | None  #: (S, N, 2) plans (None for controllers that do not plan)
+    status: list[str]
+    iterations: np.ndarray
+    cost: np.ndarray  #: smoothed cost of the plan (SPEC §4)
+    wall_time_s: np.ndarray
+    solver_time_s: np.ndarray
+    # per plant step (1 ms)
+    tp: np.ndarray  #: (P,)
+    cmd: np.ndarray  #: (P, 5) commanded (ρ, φ, θ, φ̇, θ̇)
+    actual: np.ndarray  #: (P, 3) actual (ρ, φ, θ) from forward kinematics
+    beta_sp: np.ndarray  #: (P, M) steering-angle set points
+    beta_dot_sp: np.ndarray  #: (P, M) commanded steering rates (eq. 4)
+    beta: np.ndarray  #: (P, M) actual steering angles
+    beta_dot: np.ndarray  #: (P, M) actual steering rates
+    motor: np.ndarray  #: (P, M) actual drive motor rates
+    residual: np.ndarray  #: (P,) actuator-fighting residual [m/s]
+    at_limit: np.ndarray  #: (P, M) wheel module at a rate or acceleration limit
+    build_time_s: float = math.nan
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+class ClosedLoop:
+    """The simulator for one robot, settings dict and scenario."""
+
+    def __init__(self, scenario, robot, settings: dict[str, Any]):
+        self.scenario = scenario
+        self.robot = robot
+        self.settings = settings
+        self.T = float(settings["dt"])
+        self.dtp = float(settings["plant_dt"])
+        self.n_sub = max(1, round(self.T / self.dtp))
+        self.dtp = self.T / self.n_sub
+        self.n_delay = round(float(settings["delay"]) / self.dtp)
+        self.n_steps = max(1, round(scenario.duration / self.T))
+
+    def run(self, controller) -> Trace:
+        rb, sc, T, dtp, n_sub = self.robot, self.scenario, self.T, self.dtp, self.n_sub
+        M, S = rb.M, self.n_steps
+        P = S * n_sub
+        k_rho, c_rho, m_rho = (
+            float(self.settings[k]) for k in ("rho_stiffness", "rho_damping", "rho_mass")
+        )
+        tau = np.arange(1, n_sub + 1) * dtp  # plant instants inside one period
+
+        # --- initial state: moving steadily at the scenario's initial twist
+        rho0, phi0, theta0 = (float(v) for v in sc.initial)
+        beta = np.asarray(rb.steering_angles(phi0, theta0), dtype=float).copy()
+        beta_sp_prev = beta.copy()
+        _, _, motor0 = rb.wheel_setpoints(rho0, phi0, theta0, 0.0, 0.0, beta)
+        motor = np.asarray(motor0, dtype=float).copy()
+        beta_dot = np.zeros(M)
+        rho_c, drho_c = rho0, 0.0
+        own = np.array([phi0, theta0, 0.0, 0.0])  # controller's own ICM state
+        meas_hist = np.empty((P + 1, 3))
+        meas_hist[0] = (rho0, phi0, theta0)
+
+        tr = _allocate(S, P, M, controller)
+        tr.build_time_s = float(getattr(controller, "build_time_s", math.nan))
+        steer_max, steer_acc = rb.steer_rate_max, rb.steer_acc_max
+        drive_max, drive_acc = rb.drive_rate_max, rb.drive_acc_max
+
+        for k in range(S):
+            t = k * T
+            sp_idx, sp = _active_setpoint(sc, t)
+            target = (float(sp.phi), float(sp.theta))
+            j_meas = max(0, k * n_sub - self.n_delay)
+            m_rho, m_phi, m_theta = meas_hist[j_meas]
+            x0 = own.copy()
+            if m_rho >= RHO_HOLD:
+                x0[0], x0[1] = m_phi, m_theta
+            x0[0] = wrap_angle(x0[0])
+            x0[1] = min(max(x0[1], -0.5 * math.pi), 0.5 * math.pi)
+
+            status, res = "failed", None
+            try:
+                res = controller.step(x0, target)
+                u = np.asarray(res.u, dtype=float)
+                status = res.status if np.isfinite(u).all() else "failed"
+            except Exception as exc:  # a solver failure is recorded, never fatal (SPEC §11)
+                tr.info.setdefault("errors", []).append(f"step {k}: {type(exc).__name__}: {exc}")
+            if status == "failed" and (res is None or not np.isfinite(res.u).all()):
+                u = np.zeros(2)
+
+            _record_step(tr, k, t, sp, sp_idx, (m_rho, m_phi, m_theta), x0, u, status, res)
+
+            # --- commanded ICM trajectory over the period (eq. 9 with u held)
+            phi_c = x0[0] + x0[2] * tau + 0.5 * u[0] * tau * tau
+            theta_c = x0[1] + x0[3] * tau + 0.5 * u[1] * tau * tau
+            dphi_c = x0[2] + u[0] * tau
+            dtheta_c = x0[3] + u[1] * tau
+            rho_cs = np.empty(n_sub)
+            for i in range(n_sub):  # ρ filter, semi-implicit Euler at the plant rate
+                drho_c += dtp * (k_rho * (sp.rho - rho_c) - c_rho * drho_c) / m_rho
+                rho_c = max(0.0, rho_c + dtp * drho_c)
+                rho_cs[i] = rho_c
+            b_sp, bd_sp, mot_sp = rb.wheel_setpoints(
+                rho_cs, phi_c, theta_c, dphi_c, dtheta_c, beta_sp_prev
+            )
+            speed_sp = rb.wheel_speed(mot_sp, bd_sp)  # signed wheel speed along the heading
+            beta_sp_prev = b_sp[-1]
+
+            # --- wheel modules at the plant rate
+            j0 = k * n_sub
+            for i in range(n_sub):
+                want = bd_sp[i] + STEER_GAIN * (b_sp[i] - beta)
+                want = np.clip(want, -steer_max, steer_max)
+                lim_s = np.abs(want - beta_dot) > steer_acc * dtp
+                beta_dot = beta_dot + np.clip(want - beta_dot, -steer_acc * dtp, steer_acc * dtp)
+                beta = beta + beta_dot * dtp
+                want_m = np.clip(rb.motor_rate(speed_sp[i], beta_dot), -drive_max, drive_max)
+                lim_d = np.abs(want_m - motor) > drive_acc * dtp
+                motor = motor + np.clip(want_m - motor, -drive_acc * dtp, drive_acc * dtp)
+                j = j0 + i
+                tr.beta[j], tr.beta_dot[j], tr.motor[j] = beta, beta_dot, motor
+                tr.at_limit[j] = (
+                    lim_s
+                    | lim_d
+                    | (np.abs(bd_sp[i]) >= LIMIT_FRACTION * steer_max)
+                    | (np.abs(want) >= LIMIT_FRACTION * steer_max)
+                )
+
+            # --- forward kinematics of the period (vectorised) -> measurements
+            sl = slice(j0, j0 + n_sub)
+            vx, vy, om, resid = rb.forward_kinematics(tr.beta[sl], tr.motor[sl], tr.beta_dot[sl])
+            a_rho, a_phi, a_theta = twist_to_spherical(vx, vy, om, rb.d_max)
+            tr.actual[sl, 0], tr.actual[sl, 1], tr.actual[sl, 2] = a_rho, a_phi, a_theta
+            meas_hist[j0 + 1 : j0 + 1 + n_sub] = tr.actual[sl]
+            tr.residual[sl] = resid
+            tr.tp[sl] = t + tau
+            tr.cmd[sl] = np.column_stack([rho_cs, phi_c, theta_c, dphi_c, dtheta_c])
+            tr.beta_sp[sl], tr.beta_dot_sp[sl] = b_sp, bd_sp
+
+            own = np.array([phi_c[-1], theta_c[-1], dphi_c[-1], dtheta_c[-1]])
+        return tr
+
+
+def _active_setpoint(sc, t):
+    """(index, set point) active at t; index -1 before the first (the initial state holds)."""
+    idx = -1
+    for i, sp in enumerate(sc.setpoints):
+        if sp.t <= t + 1e-12:
+            idx = i
+        else:
+            break
+    return idx, sc.setpoint_at(t)
+
+
+def _allocate(S, P, M, controller) -> Trace:
+    N = controller.cfg.N if getattr(controller, "plans", False) else 0
+    nan = np.full
+    return Trace(
+        t=np.zeros(S),
+        target=np.zeros((S, 3)),
+        setpoint_index=np.zeros(S, dtype=int),
+        meas=np.zeros((S, 3)),
+        x0=np.zeros((S, 4)),
+        xdot_d=np.zeros((S, 2)),
+        u=np.zeros((S, 2)),
+        U=nan((S, N, 2), np.nan) if N else None,
+        status=[""] * S,
+        iterations=np.zeros(S, dtype=int),
+        cost=nan(S, np.nan),
+        wall_time_s=nan(S, np.nan),
+        solver_time_s=nan(S, np.nan),
+        tp=np.zeros(P),
+        cmd=np.zeros((P, 5)),
+        actual=np.zeros((P, 3)),
+        beta_sp=np.zeros((P, M)),
+        beta_dot_sp=np.zeros((P, M)),
+        beta=np.zeros((P, M)),
+        beta_dot=np.zeros((P, M)),
+        motor=np.zeros((P, M)),
+        residual=np.zeros(P),
+        at_limit=np.zeros((P, M), dtype=bool),
+    )
+
+
+def _record_step(tr, k, t, sp, sp_idx, meas, x0, u, status, res) -> None:
+    tr.t[k] = t
+    tr.target[k] = (sp.rho, sp.phi, sp.theta)
+    tr.setpoint_index[k] = sp_idx
+    tr.meas[k] = meas
+    tr.x0[k] = x0
+    tr.u[k] = u
+    tr.status[k] = status
+    if res is None:
+        return
+    tr.xdot_d[k] = res.xdot_d
+    tr.iterations[k] = res.iterations
+    tr.cost[k] = res.cost
+    tr.wall_time_s[k] = res.wall_time_s
+    tr.solver_time_s[k] = res.solver_time_s
+    if tr.U is not None and res.U is not None and res.U.shape == tr.U.shape[1:]:
+        tr.U[k] = res.U
+
+
+def simulate(scenario, robot, settings, controller) -> Trace:
+    """Run one closed loop (convenience wrapper)."""
+    controller.reset()
+    return ClosedLoop(scenario, robot, settings).run(controller)
