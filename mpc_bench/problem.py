@@ -57,11 +57,12 @@ class ProblemConfig:
       100 times too small (SOLVER_NOTES);
     - ``r`` = 10: R = r·I; sqrt(r/q33) ≈ 0.22 s is the time constant of velocity tracking,
       inside the 0.32 s horizon;
-    - ``mu`` = 300: the potentials have to compete with the tracking term (q33 · 1 (rad/s)² per
-      stage) to bend the predicted path around the r0 ellipses at x_max = π.  Measured in closed
-      loop with `pmp` (README, "Default weights"): μ = 100 lets the ICM pass the Fig. 5
-      singular points at r ≈ 0.34, μ = 300 at r ≈ 0.9; μ ≥ 1000 makes K = 0.065 diverge at
-      some steps deep inside a potential (the gradient ∝ μ/b² is too steep for a fixed K).
+    - ``mu`` = 200: the potentials have to compete with the tracking term (q33 · 1 (rad/s)² per
+      stage) to bend the predicted path around the r0 ellipses at x_max = π.  Chosen from a
+      closed-loop sweep with `pmp` over every shipped scenario (README, "Default weights"):
+      μ = 100 passes the Fig. 5 singular points at r ≈ 0.4; μ = 200 at r ≈ 0.85 with no
+      diverged step anywhere; μ = 300 already diverges at one step of Fig. 5 (deep inside a
+      potential the gradient ∝ μ/b² is too steep for a fixed K, the paper's own warning).
     """
 
     dt: float = 0.02  #: control period and MPC step [s]
@@ -70,7 +71,7 @@ class ProblemConfig:
     q33: float = 200.0  #: weight on the φ̇ tracking error
     q44: float = 200.0  #: weight on the θ̇ tracking error
     r: float = 10.0  #: R = r·I, weight on the input (ICM acceleration)
-    mu: float = 300.0  #: scale μ of the repulsive potentials, eq. (13)
+    mu: float = 200.0  #: scale μ of the repulsive potentials, eq. (13)
     r0: float = 1.4  #: influence radius of the potentials (normalised), eq. (13)
     a: float = 0.5  #: φ half-axis of the normalised distance, eq. (14) [rad]
     b: float = 0.15  #: θ half-axis of the normalised distance, eq. (14) [rad]

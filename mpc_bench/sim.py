@@ -96,7 +96,7 @@ class ClosedLoop:
         rb, sc, T, dtp, n_sub = self.robot, self.scenario, self.T, self.dtp, self.n_sub
         M, S = rb.M, self.n_steps
         P = S * n_sub
-        k_rho, c_rho, m_rho = (
+        k_rho, c_rho, mass_rho = (
             float(self.settings[k]) for k in ("rho_stiffness", "rho_damping", "rho_mass")
         )
         tau = np.arange(1, n_sub + 1) * dtp  # plant instants inside one period
@@ -149,7 +149,7 @@ class ClosedLoop:
             dtheta_c = x0[3] + u[1] * tau
             rho_cs = np.empty(n_sub)
             for i in range(n_sub):  # ρ filter, semi-implicit Euler at the plant rate
-                drho_c += dtp * (k_rho * (sp.rho - rho_c) - c_rho * drho_c) / m_rho
+                drho_c += dtp * (k_rho * (sp.rho - rho_c) - c_rho * drho_c) / mass_rho
                 rho_c = max(0.0, rho_c + dtp * drho_c)
                 rho_cs[i] = rho_c
             b_sp, bd_sp, mot_sp = rb.wheel_setpoints(

@@ -1,0 +1,219 @@
+"""Per-run metrics of a closed-loop trace (SPEC §8), and the optimality gaps against J*.
+
+Definitions (README, "Metrics"):
+
+- time: percentiles of the wall time of the controller call; a deadline miss is a step whose
+  wall time exceeds the budget (``budget_ms``); set-up (build) time is reported separately;
+- reach time of a set point: time from its start until the *actual* angles are within
+  ``REACH_TOL`` of it and stay there for ``REACH_HOLD`` (φ ignored for a pure-rotation target,
+  |θ_d| > π/2 − 0.05; for a stop, ρ_d = 0, the criterion is ρ < ``RHO_STOP``); None if never;
+- r_min: minimum over the run of the normalised distance r_i (eq. 14) of the actual ICM to any
+  singular point; time inside r0: time with min_i r_i < r0;
+- steering rates: peak and RMS over wheels and plant samples of |β̇|, commanded (eq. 4 of the
+  commanded ICM) and actual (wheel modules);
+- smoothness: sign changes of the controlled φ̇ and θ̇ with a deadband of ``DEADBAND`` (counted
+  between excursions beyond ±deadband), and the RMS of Δu between control steps;
+- closed-loop cost: Σ over steps of the realised stage cost at (x_0, u_0) with the step's ẋ_d,
+  on the smoothed cost of SPEC §4;
+- success: no diverged or failed step, no non-finite value, every set point reached;
+- gap: J(U) − J* of the controller's plan against the reference optimum of the same smoothed
+  cost from the same x_0, absolute and relative (J − J*)/max(|J*|, 1e-9).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from .problem import POLE_BAND, Problem
+from .robot import wrap_angle
+from .sim import RHO_HOLD
+
+REACH_TOL = 0.05  #: [rad]
+REACH_HOLD = 0.2  #: [s]
+RHO_STOP = 0.01  #: [m/s]
+DEADBAND = 0.05  #: [rad/s]
+
+
+def _pct(x, q) -> float:
+    x = np.asarray(x, dtype=float)
+    x = x[np.isfinite(x)]
+    return float(np.percentile(x, q)) if x.size else math.nan
+
+
+def time_metrics(wall, solver, budget_s: float) -> dict[str, Any]:
+    wall = np.asarray(wall, dtype=float)
+    return {
+        "time_p50_s": _pct(wall, 50),
+        "time_p95_s": _pct(wall, 95),
+        "time_p99_s": _pct(wall, 99),
+        "time_max_s": float(np.nanmax(wall)) if np.isfinite(wall).any() else math.nan,
+        "time_mean_s": float(np.nanmean(wall)) if np.isfinite(wall).any() else math.nan,
+        "solver_time_p50_s": _pct(solver, 50),
+        "deadline_misses": int((wall > budget_s).sum()),
+        "budget_s": budget_s,
+    }
+
+
+def reach_times(trace, scenario) -> list[float | None]:
+    """Reach time of every set point [s after its start], None if not reached (module doc)."""
+    tp, act = trace.tp, trace.actual
+    dt = tp[1] - tp[0] if tp.size > 1 else 1e-3
+    hold = max(1, round(REACH_HOLD / dt))
+    out: list[float | None] = []
+    sps = scenario.setpoints
+    for i, sp in enumerate(sps):
+        t_end = sps[i + 1].t if i + 1 < len(sps) else math.inf
+        m = (tp > sp.t) & (tp <= t_end + 1e-12)
+        idx = np.flatnonzero(m)
+        if idx.size == 0:
+            out.append(None)
+            continue
+        if sp.rho < 1e-3:
+            inside = act[idx, 0] < RHO_STOP
+        else:
+            e_th = np.abs(act[idx, 2] - sp.theta)
+            if abs(sp.theta) > 0.5 * math.pi - POLE_BAND:
+                inside = e_th < REACH_TOL
+            else:
+                e_phi = np.abs(wrap_angle(act[idx, 1] - sp.phi))
+                inside = (e_phi < REACH_TOL) & (e_th < REACH_TOL)
+        out.append(_first_hold(inside, hold, tp[idx], sp.t, last_window=(t_end == math.inf)))
+    return out
+
+
+def _first_hold(inside, hold, t, t0, last_window: bool) -> float | None:
+    """First time from which ``inside`` stays true for ``hold`` samples."""
+    n = inside.size
+    if n == 0:
+        return None
+    # run length of consecutive True ending at each index, computed backwards
+    run = np.zeros(n + 1, dtype=int)
+    for j in range(n - 1, -1, -1):
+        run[j] = run[j + 1] + 1 if inside[j] else 0
+    ok = run[:n] >= hold
+    # the run of the last window may be cut by the end of the scenario: still counts when it
+    # lasts to the end (nothing else can be asked of it)
+    if last_window:
+        ok |= inside & (run[:n] == n - np.arange(n)) & (run[:n] > 0)
+    j = np.flatnonzero(ok)
+    return float(t[j[0]] - t0) if j.size else None
+
+
+def sign_changes(v, deadband: float = DEADBAND) -> int:
+    """Sign changes of v with a deadband: excursions beyond ±deadband that alternate."""
+    s = np.where(v > deadband, 1, np.where(v < -deadband, -1, 0))
+    s = s[s != 0]
+    return int((s[1:] != s[:-1]).sum()) if s.size > 1 else 0
+
+
+def closed_loop_metrics(trace, scenario, problem: Problem) -> dict[str, Any]:
+    r = problem.normalised_distance(trace.actual[:, 1:3]).min(axis=-1)
+    # at a standstill the measured angles are undefined (SPEC §3): no distance there
+    r = np.where(trace.actual[:, 0] >= RHO_HOLD, r, np.inf)
+    dtp = float(trace.tp[1] - trace.tp[0]) if trace.tp.size > 1 else 1e-3
+    bd_cmd, bd_act = np.abs(trace.beta_dot_sp), np.abs(trace.beta_dot)
+    du = np.diff(trace.u, axis=0)
+    rts = reach_times(trace, scenario)
+    statuses = trace.status
+    finite = bool(
+        np.isfinite(trace.actual).all()
+        and np.isfinite(trace.u).all()
+        and np.isfinite(trace.cmd).all()
+    )
+    diverged = statuses.count("diverged")
+    failed = statuses.count("failed")
+    # realised stage cost at each step (smoothed cost, SPEC §4)
+    cfg = problem.cfg
+    ev = trace.x0[:, 2:] - trace.xdot_d
+    stage = (
+        0.5 * cfg.r * (trace.u**2).sum(1)
+        + 0.5 * (cfg.q33 * ev[:, 0] ** 2 + cfg.q44 * ev[:, 1] ** 2)
+        + problem.potential(trace.x0[:, :2], "smoothed")
+    )
+    return {
+        "reach_times_s": rts,
+        "setpoints_reached": int(sum(t is not None for t in rts)),
+        "setpoints": len(rts),
+        "r_min": float(r.min()) if np.isfinite(r).any() else math.nan,
+        "time_inside_r0_s": float((r < cfg.r0).sum() * dtp),
+        "steer_rate_peak_cmd": float(bd_cmd.max()),
+        "steer_rate_rms_cmd": float(np.sqrt(np.mean(bd_cmd**2))),
+        "steer_rate_peak_actual": float(bd_act.max()),
+        "steer_rate_rms_actual": float(np.sqrt(np.mean(bd_act**2))),
+        "time_at_limit_s": float(trace.at_limit.any(axis=1).sum() * dtp),
+        "fighting_residual_max": float(trace.residual.max()),
+        "fighting_residual_rms": float(np.sqrt(np.mean(trace.residual**2))),
+        "sign_changes_dphi": sign_changes(trace.x0[:, 2]),
+        "sign_changes_dtheta": sign_changes(trace.x0[:, 3]),
+        "du_rms": float(np.sqrt(np.mean((du**2).sum(1)))) if du.size else 0.0,
+        "closed_loop_cost": float(stage.sum()),
+        "diverged_steps": diverged,
+        "failed_steps": failed,
+        "finite": finite,
+        "success": bool(
+            finite and diverged == 0 and failed == 0 and all(t is not None for t in rts)
+        ),
+    }
+
+
+def oscillations(m: dict[str, Any]) -> int:
+    """The oscillation count of the claims table: sign changes of φ̇ plus θ̇."""
+    return int(m["sign_changes_dphi"] + m["sign_changes_dtheta"])
+
+
+def compute_gaps(trace, controller, every: int, reference=None) -> dict[str, Any]:
+    """Gaps of the controller's plans against J* on every ``every``-th step (SPEC §8).
+
+    The reference is IPOPT at tolerance 1e-10, best of the controller's own plan, the shifted
+    previous reference and zero.  Returns per-step arrays (``gap_steps``, ``gap_abs``,
+    ``gap_rel``, ``J_star``) and the summary (median, p95, max; ``reference_failures``: steps
+    whose gap is below −1e-9·|J*|, i.e. the reference lost to the controller).
+    """
+    from .reference import ReferenceSolver, gap, reference_failed
+
+    if trace.U is None or every <= 0:
+        return {"gap_defined": False}
+    ref = reference or ReferenceSolver(controller.cfg, controller.robot.singular_points())
+    steps = np.arange(0, trace.t.size, every)
+    J_star = np.full(steps.size, np.nan)
+    g_abs, g_rel = np.full(steps.size, np.nan), np.full(steps.size, np.nan)
+    fails = 0
+    for n, k in enumerate(steps):
+        U = trace.U[k]
+        if not np.isfinite(U).all():
+            continue
+        res = ref.solve(trace.x0[k], trace.xdot_d[k], [U, np.zeros_like(U)])
+        J = controller.eval_problem.cost(trace.x0[k], trace.xdot_d[k], U, "smoothed")
+        J_star[n] = res.J_star
+        g_abs[n], g_rel[n] = gap(J, res.J_star)
+        fails += bool(reference_failed(J, res.J_star))
+    ok = np.isfinite(g_rel)
+    return {
+        "gap_defined": True,
+        "gap_every": int(every),
+        "gap_steps": steps,
+        "J_star": J_star,
+        "gap_abs": g_abs,
+        "gap_rel": g_rel,
+        "gap_abs_median": _pct(g_abs[ok], 50),
+        "gap_abs_p95": _pct(g_abs[ok], 95),
+        "gap_abs_max": float(g_abs[ok].max()) if ok.any() else math.nan,
+        "gap_rel_median": _pct(g_rel[ok], 50),
+        "gap_rel_p95": _pct(g_rel[ok], 95),
+        "gap_rel_max": float(g_rel[ok].max()) if ok.any() else math.nan,
+        "reference_failures": int(fails),
+    }
+
+
+GAP_SUMMARY_KEYS = (
+    "gap_abs_median",
+    "gap_abs_p95",
+    "gap_abs_max",
+    "gap_rel_median",
+    "gap_rel_p95",
+    "gap_rel_max",
+    "reference_failures",
+)
