@@ -29,8 +29,11 @@ N_PARAM = 6
 
 
 def _wrap(a):
-    """Wrap to (-π, π], the formula of :func:`mpc_bench.problem.wrap_angle` (derivative 1)."""
-    return a - 2.0 * math.pi * ca.ceil((a - math.pi) / (2.0 * math.pi))
+    """Wrap Δφ to (-π, π] by the formula of the Problem's hot-path wrap (AD derivative 1).
+
+    The interval ends never matter: every potential vanishes for |Δφ| > a·r0 < π (SPEC §4).
+    """
+    return a - 2.0 * math.pi * ca.ceil((a - math.pi) * (0.5 / math.pi))
 
 
 def potential_expr(cfg: ProblemConfig, C: np.ndarray, phi, theta, kind: str = "smoothed"):
@@ -117,6 +120,20 @@ def tolerance_options(tol: float) -> dict[str, Any]:
     }
 
 
+#: IPOPT return_status -> common status of :data:`mpc_bench.controllers.base.STATUSES`.
+_STATUS_MAP = {
+    "Solve_Succeeded": "ok",
+    "Solved_To_Acceptable_Level": "ok",
+    "Maximum_Iterations_Exceeded": "max_iter",
+}
+
+
+def map_status(return_status: str) -> str:
+    """ "ok" for Solve_Succeeded / Solved_To_Acceptable_Level, "max_iter" for
+    Maximum_Iterations_Exceeded, "failed" for anything else."""
+    return _STATUS_MAP.get(return_status, "failed")
+
+
 @dataclass
 class IpoptNLP:
     """One parametric NLP and its layout.  Decision w = (vec U, [x_1 … x_N]) with vec U = U.ravel().
@@ -180,6 +197,7 @@ def build_ipopt_nlp(
 ) -> IpoptNLP:
     """IPOPT on the *smoothed* cost of SPEC §4 with p = (x_0, ẋ_d); silent, timed, never raising.
 
+    ``error_on_fail`` is off: a failure is the recorded ``return_status``, not an exception.
     ``warm_start`` sets ``warm_start_init_point`` so IPOPT takes the given duals (lam_x0, lam_g0)
     as well as the primal start.  The Hessian is exact (the smoothed potential is C²).
     ``options`` are extra ``nlpsol`` options merged last (e.g. ``{"ipopt.max_iter": 2}``).
@@ -210,6 +228,7 @@ def build_ipopt_nlp(
         "print_time": False,
         "record_time": True,
         "error_on_fail": False,
+        "show_eval_warnings": False,  # NaN warnings would print; the status records them
         "ipopt.print_level": 0,
         "ipopt.sb": "yes",
         "ipopt.max_iter": int(max_iter),

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from ..casadi_model import N_PARAM, build_ipopt_nlp
+from ..casadi_model import N_PARAM, build_ipopt_nlp, map_status
 from ..errors import ConfigError
 from .base import Controller, StepResult, shift_plan
 
@@ -31,19 +31,6 @@ TOL_PROFILES: dict[str, float] = {"low": 1e-3, "mid": 1e-6, "high": 1e-9}
 
 #: IPOPT iteration cap per control step; warm-started steps need a handful.
 MAX_ITER = 100
-
-#: IPOPT return_status -> common status of :data:`mpc_bench.controllers.base.STATUSES`.
-_STATUS_MAP = {
-    "Solve_Succeeded": "ok",
-    "Solved_To_Acceptable_Level": "ok",
-    "Maximum_Iterations_Exceeded": "max_iter",
-}
-
-
-def map_status(return_status: str) -> str:
-    """ "ok" for Solve_Succeeded / Solved_To_Acceptable_Level, "max_iter" for
-    Maximum_Iterations_Exceeded, "failed" for anything else."""
-    return _STATUS_MAP.get(return_status, "failed")
 
 
 class IpoptController(Controller):
@@ -110,14 +97,17 @@ class IpoptController(Controller):
         if nlp.n_g:
             args.update(lbg=self._zeros_g, ubg=self._zeros_g, lam_g0=nlp.shift_lam_g(self._lam_g))
         raw, iters, t_solver, sol = "unknown", 0, math.nan, None
-        try:
-            sol = self._solver(**args)
-            stats = self._solver.stats()
-            raw = str(stats.get("return_status", "unknown"))
-            iters = int(stats.get("iter_count", 0))
-            t_solver = float(stats.get("t_wall_total", math.nan))
-        except Exception as exc:  # noqa: BLE001 - a solver failure is a recorded step, never a crash
-            raw = f"exception: {type(exc).__name__}: {exc}"
+        if not (np.isfinite(x0).all() and np.isfinite(xdot_d).all()):
+            raw = "not solved: non-finite x0 or xdot_d"  # IPOPT would only fail on it
+        else:
+            try:
+                sol = self._solver(**args)
+                stats = self._solver.stats()
+                raw = str(stats.get("return_status", "unknown"))
+                iters = int(stats.get("iter_count", 0))
+                t_solver = float(stats.get("t_wall_total", math.nan))
+            except Exception as exc:  # a solver failure is a recorded step
+                raw = f"exception: {type(exc).__name__}: {exc}"
         status = map_status(raw)
         U = X = None
         if sol is not None and status != "failed":

@@ -1,0 +1,418 @@
+"""The ``ipopt`` controller, its CasADi model of the cost, and the reference optimum J*.
+
+The CasADi expression must be *the* cost of :class:`mpc_bench.problem.Problem` (value and AD
+gradient, both potentials), so that IPOPT's optimum is the J* every gap is measured against.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mpc_bench.casadi_model import cost_function, map_status, potential_expr, tolerance_options
+from mpc_bench.controllers import build_controller, get_controller
+from mpc_bench.controllers.ipopt_ import TOL_PROFILES, IpoptController
+from mpc_bench.controllers.pmp import PMPController
+from mpc_bench.errors import ConfigError
+from mpc_bench.problem import Problem, desired_velocity
+from mpc_bench.reference import ReferenceSolver, RefResult, gap, reference_failed
+from mpc_bench.robot import cob3
+from mpc_bench.settings import problem_config, resolve
+
+ROBOT = cob3()
+C = ROBOT.singular_points()
+#: The problem the tests are tuned on, pinned so that retuning the defaults cannot move the
+#: hand-picked cases (a non-convex state, PMP convergence at the paper's K).
+PINNED = {
+    "N": 16,
+    "dt": 0.02,
+    "kp": 6.0,
+    "q33": 200.0,
+    "q44": 200.0,
+    "r": 10.0,
+    "mu": 300.0,
+    "r0": 1.4,
+    "a": 0.5,
+    "b": 0.15,
+    "eps": 0.1,
+    "delta": 0.1,
+    "x_max": math.pi,
+    "K": 0.065,
+}
+
+
+def _settings(**overrides):
+    return resolve(PINNED, overrides)
+
+
+CFG = problem_config(_settings())
+PROBLEM = Problem(CFG, C)
+
+
+def _random_case(rng, near: bool):
+    """(x0, xdot_d, U): x0 near a singular point (inside r0) or anywhere on the domain."""
+    if near:
+        i = rng.integers(len(C))
+        pt = C[i] + rng.normal(0.0, [0.25, 0.08])
+    else:
+        pt = np.array([rng.uniform(-np.pi, np.pi), rng.uniform(-1.5, 1.5)])
+    x0 = np.r_[pt, rng.normal(0.0, 1.5, 2)]
+    xdot_d = rng.normal(0.0, 2.0, 2)
+    U = rng.normal(0.0, rng.choice([1.0, 20.0, 80.0]), (CFG.N, 2))
+    return x0, xdot_d, U
+
+
+def _hard_cases(n: int = 6, seed: int = 1):
+    """States next to singular points, with set points across them: several IPOPT iterations."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        i = rng.integers(len(C))
+        x0 = np.r_[C[i] + rng.normal(0, [0.3, 0.1]), rng.normal(0, 1.5, 2)]
+        target = C[i] + rng.normal(0, [0.8, 0.3])
+        out.append((x0, target))
+    return out
+
+
+@pytest.fixture(scope="module")
+def cost_fns():
+    return {kind: cost_function(CFG, C, kind, with_grad=True) for kind in ("smoothed", "original")}
+
+
+@pytest.fixture(scope="module")
+def reference():
+    return ReferenceSolver(CFG, C)
+
+
+def _ctrl(**overrides):
+    return IpoptController(_settings(**overrides), ROBOT)
+
+
+# ----------------------------------------------------------------------------- the CasADi model
+@pytest.mark.parametrize("kind", ["smoothed", "original"])
+@pytest.mark.parametrize("near", [True, False])
+def test_symbolic_cost_equals_problem_cost(cost_fns, kind, near):
+    rng = np.random.default_rng(10 + near)
+    n_active = 0
+    for _ in range(60):
+        x0, xd, U = _random_case(rng, near)
+        J_ca = float(cost_fns[kind](x0, xd, U)[0])
+        J_np = PROBLEM.cost(x0, xd, U, kind)
+        assert J_ca == pytest.approx(J_np, rel=1e-10, abs=1e-12)
+        n_active += PROBLEM.potential(PROBLEM.predict(x0, U)[1:, :2], kind).sum() > 0
+    if near:
+        assert n_active > 30  # the potentials really were exercised
+
+
+@pytest.mark.parametrize("kind", ["smoothed", "original"])
+@pytest.mark.parametrize("near", [True, False])
+def test_ad_gradient_equals_cost_grad(cost_fns, kind, near):
+    """The "gradient checked against CasADi AD" requirement: condensed and costate forms."""
+    rng = np.random.default_rng(20 + near)
+    for _ in range(60):
+        x0, xd, U = _random_case(rng, near)
+        J_ca, g_ca = cost_fns[kind](x0, xd, U)
+        g_ca = np.asarray(g_ca)
+        J, g = PROBLEM.cost_grad(x0, xd, U, kind)
+        scale = max(1.0, np.abs(g_ca).max())
+        np.testing.assert_allclose(g, g_ca, rtol=1e-9, atol=1e-10 * scale)
+        g_costate = PROBLEM.gradient_costate(x0, xd, U, kind)
+        np.testing.assert_allclose(g_costate, g_ca, rtol=1e-9, atol=1e-10 * scale)
+        assert float(J_ca) == pytest.approx(J, rel=1e-10, abs=1e-12)
+
+
+@pytest.fixture(scope="module")
+def potential_fns():
+    import casadi as ca
+
+    z = ca.SX.sym("z", 2)
+    out = {}
+    for kind in ("smoothed", "original"):
+        V = potential_expr(CFG, C, z[0], z[1], kind)
+        out[kind] = ca.Function(kind, [z], [V, ca.gradient(V, z)])
+    return out
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    i=st.integers(0, len(C) - 1),
+    dphi=st.floats(-1.0, 1.0),
+    dtheta=st.floats(-0.3, 0.3),
+    kind=st.sampled_from(["smoothed", "original"]),
+)
+def test_potential_gradient_property(potential_fns, i, dphi, dtheta, kind):
+    """Around every singular point, including deep inside r0 and across the φ wrap."""
+    z = C[i] + np.array([dphi, dtheta])
+    z[0] = (z[0] + np.pi) % (2 * np.pi) - np.pi + 1e-12  # stay on the wrapped domain
+    r = PROBLEM.normalised_distance(z).min()
+    if kind == "original" and r < 1e-3:
+        return  # infinite at the singular point; nothing to compare
+    V_ca, g_ca = potential_fns[kind](z)
+    V, g = PROBLEM.potential_grad(z[None, :], kind)
+    assert float(V[0]) == pytest.approx(float(V_ca), rel=1e-10, abs=1e-12)
+    g_ca = np.asarray(g_ca).ravel()
+    np.testing.assert_allclose(g[0], g_ca, rtol=1e-9, atol=1e-9 * max(1.0, np.abs(g_ca).max()))
+
+
+def test_wrap_matches_problem_across_pi(cost_fns):
+    """φ near ±π: the wrap of the φ difference is the same floor-type formula."""
+    for phi in (np.pi - 1e-9, -np.pi + 1e-9, np.pi, 3.0, -3.0, 2.9):
+        x0 = np.array([phi, -0.7, 2.0, 0.3])
+        U = np.full((CFG.N, 2), 5.0)
+        xd = np.array([3.0, 0.0])
+        J_ca = float(cost_fns["smoothed"](x0, xd, U)[0])
+        assert J_ca == pytest.approx(PROBLEM.cost(x0, xd, U, "smoothed"), rel=1e-10)
+
+
+# ----------------------------------------------------------------------------- the controller
+def test_registry_builds_ipopt():
+    assert get_controller("ipopt") is IpoptController
+    ctrl = build_controller("ipopt", _settings(), ROBOT)
+    assert ctrl.name == "ipopt" and ctrl.shooting == "multiple" and ctrl.tol == 1e-6
+    assert ctrl.build_time_s > 0
+
+
+def test_single_and_multiple_shooting_same_optimum():
+    single, multiple = _ctrl(shooting="single", tol="high"), _ctrl(shooting="multiple", tol="high")
+    assert single.nlp.n_g == 0 and multiple.nlp.n_g == 4 * CFG.N
+    for x0, target in _hard_cases(8):
+        single.reset()
+        multiple.reset()
+        a, b = single.step(x0, target), multiple.step(x0, target)
+        assert a.status == b.status == "ok"
+        assert a.cost == pytest.approx(b.cost, rel=1e-6)
+        np.testing.assert_allclose(a.U, b.U, atol=1e-4)
+
+
+@pytest.mark.parametrize("shooting", ["single", "multiple"])
+def test_solution_is_stationary(shooting):
+    ctrl = _ctrl(shooting=shooting, tol="high")
+    for x0, target in _hard_cases(8):
+        ctrl.reset()
+        res = ctrl.step(x0, target)
+        J, g = PROBLEM.cost_grad(x0, res.xdot_d, res.U)
+        assert res.status == "ok"
+        assert np.abs(g).max() < 1e-6 * max(1.0, abs(J))
+        assert res.cost == pytest.approx(J, rel=1e-14)
+
+
+def test_step_result_fields():
+    ctrl = _ctrl()
+    x0, target = _hard_cases(1)[0]
+    res = ctrl.step(x0, target)
+    assert res.U.shape == (CFG.N, 2) and res.X.shape == (CFG.N + 1, 4)
+    np.testing.assert_array_equal(res.u, res.U[0])
+    np.testing.assert_allclose(res.X, PROBLEM.predict(x0, res.U))
+    np.testing.assert_allclose(res.xdot_d, desired_velocity(x0, target, CFG))
+    assert res.cost == PROBLEM.cost(x0, res.xdot_d, res.U, "smoothed")
+    assert res.iterations >= 1
+    assert res.info["solver_status"] == "Solve_Succeeded"
+    assert 0 < res.solver_time_s and math.isfinite(res.wall_time_s)
+
+
+@pytest.mark.parametrize("shooting", ["single", "multiple"])
+def test_warm_start_reduces_iterations(shooting):
+    warm, cold = _ctrl(shooting=shooting), _ctrl(shooting=shooting)
+    n_warm = n_cold = 0
+    A, B = PROBLEM.A, PROBLEM.B
+    for x0, target in _hard_cases(10):
+        warm.reset()
+        first = warm.step(x0, target)
+        x1 = A @ x0 + B @ first.u  # the shifted problem: one receding-horizon step later
+        w = warm.step(x1, target)
+        cold.reset()
+        c = cold.step(x1, target)
+        assert w.status == c.status == "ok"
+        assert w.iterations <= c.iterations
+        assert w.cost == pytest.approx(c.cost, rel=1e-6)
+        n_warm += w.iterations
+        n_cold += c.iterations
+    assert n_warm < n_cold
+
+
+def test_warm_start_uses_shifted_duals():
+    ctrl = _ctrl(shooting="multiple")
+    x0, target = _hard_cases(1)[0]
+    ctrl.step(x0, target)
+    lam_g = ctrl._lam_g.copy()
+    assert np.abs(lam_g).max() > 0  # the costates of the dynamics
+    shifted = ctrl.nlp.shift_lam_g(lam_g)
+    np.testing.assert_array_equal(shifted[:-4], lam_g[4:])
+    np.testing.assert_array_equal(shifted[-4:], lam_g[-4:])
+
+
+def test_tol_profiles():
+    assert TOL_PROFILES == {"low": 1e-3, "mid": 1e-6, "high": 1e-9}
+    for name, tol in TOL_PROFILES.items():
+        assert _ctrl(tol=name).tol == tol
+        opts = tolerance_options(tol)
+        assert opts["ipopt.tol"] == opts["ipopt.constr_viol_tol"] == tol
+        assert opts["ipopt.acceptable_tol"] == opts["ipopt.acceptable_constr_viol_tol"] == 10 * tol
+    with pytest.raises(ConfigError):
+        IpoptController({**_settings(), "tol": "extreme"}, ROBOT)
+    with pytest.raises(ConfigError):
+        tolerance_options(0.0)
+
+
+def test_tighter_profile_is_not_worse():
+    x0, target = _hard_cases(1)[0]
+    costs = {name: _ctrl(tol=name).step(x0, target).cost for name in TOL_PROFILES}
+    assert costs["high"] <= costs["mid"] + 1e-9 * costs["mid"]
+    assert costs["mid"] <= costs["low"] + 1e-3 * costs["low"]
+
+
+def test_status_mapping():
+    assert map_status("Solve_Succeeded") == "ok"
+    assert map_status("Solved_To_Acceptable_Level") == "ok"
+    assert map_status("Maximum_Iterations_Exceeded") == "max_iter"
+    for raw in (
+        "Infeasible_Problem_Detected",
+        "Restoration_Failed",
+        "Invalid_Number_Detected",
+        "Maximum_CpuTime_Exceeded",
+        "Error_In_Step_Computation",
+        "something new",
+    ):
+        assert map_status(raw) == "failed"
+
+
+def test_iteration_limit_is_recorded_not_raised():
+    ctrl = IpoptController(_settings(), ROBOT, options={"ipopt.max_iter": 1})
+    x0, target = _hard_cases(1)[0]
+    res = ctrl.step(x0, target)
+    assert res.status == "max_iter" and res.ok
+    assert res.info["solver_status"] == "Maximum_Iterations_Exceeded"
+    assert res.iterations == 1
+    assert np.isfinite(res.u).all() and math.isfinite(res.cost)
+
+
+@pytest.mark.parametrize("shooting", ["single", "multiple"])
+def test_failed_solve_falls_back_to_shifted_plan(shooting):
+    ctrl = IpoptController(
+        _settings(shooting=shooting), ROBOT, options={"ipopt.max_wall_time": 1e-9}
+    )
+    good = _ctrl(shooting=shooting)
+    (x0, target), (x1, _) = _hard_cases(2)
+    plan = good.step(x0, target).U
+    ctrl._U = plan.copy()  # as if the previous step had planned this
+    res = ctrl.step(x1, target)
+    assert res.status == "failed" and not res.ok
+    assert res.info["solver_status"] == "Maximum_WallTime_Exceeded"
+    assert res.info["fallback"] == "shifted previous plan"
+    np.testing.assert_array_equal(res.U[:-1], plan[1:])
+    assert np.isfinite(res.u).all() and math.isfinite(res.cost)
+
+
+def test_non_finite_state_is_a_failed_step_and_the_loop_goes_on():
+    ctrl = _ctrl()
+    x0, target = _hard_cases(1)[0]
+    bad = ctrl.step(np.array([np.nan, 0.0, 0.0, 0.0]), target)
+    assert bad.status == "failed" and np.isfinite(bad.u).all()
+    res = ctrl.step(x0, target)
+    assert res.status == "ok"
+
+
+def test_nothing_is_printed(capfd):
+    ctrl = _ctrl(shooting="single")
+    ctrl2 = IpoptController(_settings(), ROBOT, options={"ipopt.max_iter": 1})
+    ref = ReferenceSolver(CFG, C)
+    x0, target = _hard_cases(1)[0]
+    res = ctrl.step(x0, target)
+    ctrl2.step(x0, target)
+    ctrl.step(np.array([np.nan, 0.0, 0.0, 0.0]), target)
+    ref.solve(x0, res.xdot_d, [res.U])
+    out, err = capfd.readouterr()
+    assert out == "" and err == ""
+
+
+# ----------------------------------------------------------------------------- reference and gaps
+def test_reference_agrees_with_controller_and_multiple_shooting(reference):
+    ms = ReferenceSolver(CFG, C, shooting="multiple")
+    ctrl = _ctrl(tol="mid")
+    for x0, target in _hard_cases(5):
+        ctrl.reset()
+        res = ctrl.step(x0, target)
+        ref = reference.solve(x0, res.xdot_d, [res.U])
+        assert isinstance(ref, RefResult) and ref.status == "ok"
+        assert ref.n_starts_ok >= 1 and ref.n_starts >= 2
+        assert ref.J_star == pytest.approx(PROBLEM.cost(x0, res.xdot_d, ref.U_star), rel=1e-15)
+        assert not reference_failed(res.cost, ref.J_star)
+        assert gap(res.cost, ref.J_star)[1] < 1e-6
+        ref_ms = ms.solve(x0, res.xdot_d, [res.U])
+        assert ref_ms.J_star == pytest.approx(ref.J_star, rel=1e-9)
+
+
+def test_reference_best_of_starts(reference):
+    """A state with two local minima: the best of the starts is <= every single start."""
+    reference.reset()
+    rng = np.random.default_rng(1)
+    x0, target = _hard_cases(8, seed=3)[2]
+    xd = desired_velocity(x0, target, CFG)
+    starts = [rng.normal(0.0, scale, (CFG.N, 2)) for scale in (10.0, 30.0, 60.0) for _ in range(3)]
+    singles = [reference.solve_from(x0, xd, U0) for U0 in starts]
+    singles.append(reference.solve_from(x0, xd, np.zeros((CFG.N, 2))))
+    best = reference.solve(x0, xd, starts)
+    assert best.status == "ok" and best.n_starts == len(starts) + 1  # zero added
+    for J, _, status in singles:
+        assert status == "ok"
+        assert best.J_star <= J
+    assert max(J for J, _, _ in singles) > best.J_star * (1 + 1e-4)  # really non-convex here
+
+
+def test_reference_adds_shifted_previous(reference):
+    reference.reset()
+    x0, target = _hard_cases(1)[0]
+    xd = desired_velocity(x0, target, CFG)
+    first = reference.solve(x0, xd, [])
+    assert first.n_starts == 1  # only zero
+    x1 = PROBLEM.A @ x0 + PROBLEM.B @ first.U_star[0]
+    second = reference.solve(x1, desired_velocity(x1, target, CFG), [])
+    assert second.n_starts == 2 and second.status == "ok"
+    with pytest.raises(ValueError):
+        reference.solve(x0, xd, [np.zeros((3, 2))])
+
+
+def test_reference_failure_is_reported(reference):
+    res = reference.solve(np.array([np.nan, 0, 0, 0]), np.zeros(2), [])
+    assert res.status == "failed" and math.isnan(res.J_star) and res.U_star is None
+
+
+def test_pmp_converges_to_reference(reference):
+    """The paper's gradient descent with many iterations reaches the IPOPT optimum.
+
+    Case 0 of ``_hard_cases`` is left out on purpose: the Hessian of J at its optimum has
+    λ_max ≈ 30.99 > 2/K = 30.77, so the fixed K = 0.065 settles in a period-2 cycle (gap ≈ 1e-3
+    at any iteration count).  That is the method's behaviour, not a fault of the reference.
+    """
+    pmp = PMPController(_settings(iterations=500), ROBOT)
+    for x0, target in _hard_cases(5)[1:]:
+        pmp.reset()
+        reference.reset()
+        res = pmp.step(x0, target)
+        ref = reference.solve(x0, res.xdot_d, [res.U])
+        assert res.status == "ok" and ref.status == "ok"
+        _, rel = gap(res.cost, ref.J_star)
+        assert -1e-9 <= rel < 1e-6
+
+
+def test_gap_hand_cases():
+    assert gap(11.0, 10.0) == (1.0, pytest.approx(0.1))
+    assert gap(-9.0, -10.0) == (1.0, pytest.approx(0.1))  # |J*| in the denominator
+    assert gap(1e-3, 0.0) == (1e-3, pytest.approx(1e6))  # floor 1e-9 of the denominator
+    assert gap(5.0, 5.0) == (0.0, 0.0)
+    a, r = gap(math.nan, 1.0)
+    assert math.isnan(a) and math.isnan(r)
+
+
+def test_reference_failed_hand_cases():
+    assert not reference_failed(10.0, 10.0)
+    assert not reference_failed(10.0 - 5e-9, 10.0)  # rounding: above -1e-9·|J*|
+    assert reference_failed(10.0 - 2e-8, 10.0)  # the controller beat the reference
+    assert reference_failed(9.0, 10.0)
+    assert not reference_failed(11.0, 10.0)
+    assert not reference_failed(0.0, 0.0)
+    assert not reference_failed(math.nan, 1.0) and not reference_failed(1.0, math.nan)
