@@ -1,0 +1,48 @@
+"""Shared fixtures: the cob3 robot, default settings, and a short scenario builder."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mpc_bench.robot import cob3
+from mpc_bench.scenario import parse_scenario
+from mpc_bench.settings import resolve
+
+
+@pytest.fixture(scope="session")
+def robot():
+    return cob3()
+
+
+@pytest.fixture()
+def settings():
+    return resolve()
+
+
+def short_scenario(duration=1.0, setpoints=((0.0, 0.3, 1.2, 0.3),), initial=(0.3, 0.0, 0.0)):
+    """A Scenario built from a dict: set points as (t, rho, phi, theta)."""
+    return parse_scenario(
+        {
+            "description": "test scenario",
+            "duration": duration,
+            "initial": dict(zip(("rho", "phi", "theta"), initial, strict=True)),
+            "setpoints": [
+                {"t": t, "rho": r, "phi": p, "theta": th} for t, r, p, th in setpoints
+            ],
+        },
+        source="<test>",
+    )
+
+
+#: states near and far from the singular points of cob3 (phi, theta, dphi, dtheta)
+STATES = np.array(
+    [
+        [0.0, 0.0, 0.0, 0.0],
+        [0.7, 0.6, 1.0, 0.5],
+        [0.95, 0.8, -0.3, 0.2],
+        [-2.2, -0.7, 0.5, -1.0],
+        [2.9, 0.1, 2.0, 0.0],
+    ]
+)
+TARGETS = [(1.5, 0.9), (1.2, 1.0), (0.2, 0.9), (-1.5, -0.9), (-2.9, 0.2)]

@@ -1,0 +1,164 @@
+"""The benchmark problem: dynamics, desired velocity, cost, gradients (SPEC §4)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings as hsettings, strategies as st
+
+from mpc_bench.errors import ConfigError
+from mpc_bench.problem import Problem, ProblemConfig, desired_velocity, simulate
+from mpc_bench.settings import problem_config, resolve
+
+from conftest import STATES, TARGETS
+
+
+@pytest.fixture(scope="module")
+def problems(robot):
+    C = robot.singular_points()
+    return {k: Problem(ProblemConfig(potential=k), C) for k in ("smoothed", "original")}
+
+
+def _fd_grad(pr, x0, xd, U, kind, h=1e-6):
+    g = np.zeros_like(U)
+    for idx in np.ndindex(U.shape):
+        Up, Um = U.copy(), U.copy()
+        Up[idx] += h
+        Um[idx] -= h
+        g[idx] = (pr.cost(x0, xd, Up, kind) - pr.cost(x0, xd, Um, kind)) / (2 * h)
+    return g
+
+
+def test_dynamics_matches_eq9():
+    U = np.array([[1.0, -2.0], [0.5, 0.0]])
+    X = simulate([0.1, 0.2, 0.3, 0.4], U, 0.02)
+    # hand-computed: phi1 = 0.1 + 0.3*0.02 + 1*0.02^2/2
+    assert X[1, 0] == pytest.approx(0.1 + 0.006 + 0.0002)
+    assert X[1, 1] == pytest.approx(0.2 + 0.008 - 0.0004)
+    assert X[1, 2] == pytest.approx(0.3 + 0.02)
+    assert X[2, 3] == pytest.approx(0.4 - 0.04)
+
+
+@pytest.mark.parametrize("i", range(len(STATES)))
+def test_condensed_prediction_equals_recursion(problems, i):
+    pr = problems["smoothed"]
+    U = np.random.default_rng(i).normal(size=(pr.cfg.N, 2)) * 10
+    np.testing.assert_allclose(pr.predict(STATES[i], U), simulate(STATES[i], U, pr.cfg.dt),
+                               atol=1e-13)
+
+
+@pytest.mark.parametrize("kind", ["smoothed", "original"])
+@pytest.mark.parametrize("i", range(len(STATES)))
+def test_gradient_condensed_costate_and_fd_agree(problems, kind, i):
+    pr = problems[kind]
+    x0 = STATES[i]
+    xd = desired_velocity(x0, TARGETS[i], pr.cfg)
+    U = np.random.default_rng(10 + i).normal(size=(pr.cfg.N, 2)) * 5
+    J, g = pr.cost_grad(x0, xd, U, kind)
+    assert J == pytest.approx(pr.cost(x0, xd, U, kind), rel=1e-12)
+    np.testing.assert_allclose(g, pr.gradient_costate(x0, xd, U, kind), rtol=1e-9, atol=1e-9)
+    fd = _fd_grad(pr, x0, xd, U, kind)
+    scale = max(1.0, np.abs(g).max())
+    assert np.abs(g - fd).max() / scale < 1e-6
+    # the hot-path gradient is the same numbers
+    np.testing.assert_allclose(pr.grad_z(pr.free_response(x0), xd, U), g, rtol=1e-10, atol=1e-9)
+
+
+def test_potential_hessian_against_fd(problems):
+    pr = problems["smoothed"]
+    P = np.array([[0.8, 0.7], [1.0, 0.9], [0.9, 0.76], [-2.2, -0.7], [0.0, 0.0]])
+    H = pr.potential_hessian(P)
+    h = 1e-6
+    for n in range(len(P)):
+        Hf = np.zeros((2, 2))
+        for j in range(2):
+            e = np.zeros(2)
+            e[j] = h
+            gp = pr.potential_grad(P[n : n + 1] + e, "smoothed")[1][0]
+            gm = pr.potential_grad(P[n : n + 1] - e, "smoothed")[1][0]
+            Hf[:, j] = (gp - gm) / (2 * h)
+        np.testing.assert_allclose(H[n], Hf, rtol=1e-5, atol=1e-4 * max(1, np.abs(Hf).max()))
+    # indefinite somewhere in the ring around a singular point (SOLVER_NOTES)
+    ring = np.array([[0.9039 + 0.3 * math.cos(a), math.pi / 4 + 0.09 * math.sin(a)]
+                     for a in np.linspace(0, 2 * math.pi, 16)])
+    eig = np.linalg.eigvalsh(pr.potential_hessian(ring))
+    assert (eig.min(axis=1) < 0).any()
+
+
+def test_smoothed_equals_original_in_the_limit(robot):
+    C = robot.singular_points()
+    P = np.array([[0.6, 0.7], [1.1, 0.9], [-2.0, -0.8]])
+    orig = Problem(ProblemConfig(potential="original"), C).potential(P, "original")
+    lim = Problem(ProblemConfig(eps=1e-7, delta=1e-7), C).potential(P, "smoothed")
+    np.testing.assert_allclose(lim, orig, rtol=1e-5)
+
+
+def test_potentials_vanish_outside_r0(problems):
+    pr = problems["smoothed"]
+    P = np.array([[0.0, 0.0], [3.0, 0.0], [1.6, 0.0]])
+    assert (pr.normalised_distance(P).min(axis=1) > pr.cfg.r0).all()
+    assert (pr.potential(P, "smoothed") == 0).all()
+    assert (pr.potential(P, "original") == 0).all()
+
+
+def test_smoothed_finite_at_singular_point(problems, robot):
+    pr = problems["smoothed"]
+    C = robot.singular_points()
+    J = pr.potential(C, "smoothed")
+    assert np.isfinite(J).all() and (J > 0).all()
+    _, g = pr.potential_grad(C, "smoothed")
+    np.testing.assert_allclose(g, 0.0, atol=1e-9)  # a maximum at the centre
+
+
+def test_desired_velocity_cases():
+    cfg = ProblemConfig()
+    # small error: x_eq = kp * e, toward the target
+    v = desired_velocity([0.0, 0.0, 0, 0], (0.1, -0.05), cfg)
+    np.testing.assert_allclose(v, [0.6, -0.3])
+    # large error: saturated to x_max, same direction
+    v = desired_velocity([0.0, 0.0, 0, 0], (1.0, 1.0), cfg)
+    assert np.hypot(*v) == pytest.approx(cfg.x_max)
+    assert v[0] == pytest.approx(v[1])
+    # wrap: the short way round through +-pi
+    v = desired_velocity([3.0, 0.0, 0, 0], (-3.0, 0.0), cfg)
+    assert v[0] > 0
+    # pure rotation target: no phi error
+    v = desired_velocity([1.0, 0.0, 0, 0], (-2.0, math.pi / 2 - 0.01), cfg)
+    assert v[0] == 0.0 and v[1] > 0
+
+
+@hsettings(max_examples=50, deadline=None)
+@given(phi=st.floats(-10, 10), theta=st.floats(-1.5, 1.5), pd=st.floats(-10, 10),
+       td=st.floats(-1.5, 1.5))
+def test_desired_velocity_bounded(phi, theta, pd, td):
+    cfg = ProblemConfig()
+    v = desired_velocity([phi, theta, 0, 0], (pd, td), cfg)
+    assert np.hypot(*v) <= cfg.x_max * (1 + 1e-12)
+
+
+def test_quadratic_hessian_matches_cost(problems):
+    pr = problems["smoothed"]
+    x0 = np.array([0.0, 0.0, 0.0, 0.0])  # far from potentials: the cost is quadratic
+    xd = np.array([0.5, -0.2])
+    U = np.random.default_rng(3).normal(size=(pr.cfg.N, 2)) * 0.01
+    H = pr.hessian_quadratic()
+    g0 = pr.cost_grad(x0, xd, np.zeros_like(U))[1]
+    g1 = pr.cost_grad(x0, xd, U)[1]
+    vec = lambda A: A.T.reshape(-1)  # noqa: E731 - axis-major vec(U)
+    np.testing.assert_allclose(vec(g1) - vec(g0), H @ vec(U), rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "change", [{"N": 0}, {"dt": 0.0}, {"r": -1.0}, {"mu": float("nan")}, {"potential": "x"}]
+)
+def test_bad_config_raises(change):
+    with pytest.raises(ConfigError):
+        ProblemConfig(**change)
+
+
+def test_settings_build_problem_config():
+    cfg = problem_config(resolve({"N": 8, "K": 0.1}))
+    assert cfg.N == 8
+    assert cfg.Q.shape == (4, 4) and cfg.Q[0, 0] == cfg.kp * cfg.q33
