@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 # Timing runs pin BLAS/OpenMP to one thread so that cells do not fight over the two cores.
 THREADS := OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 VECLIB_MAXIMUM_THREADS=1 NUMEXPR_NUM_THREADS=1
 
-.PHONY: install test test-fast bench regress tune figures lint format clean
+.PHONY: install test test-fast bench regress tune figures microbench lint format clean
 
 install: $(STAMP)
 
@@ -48,3 +48,6 @@ format: $(STAMP)
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache .hypothesis
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +
+
+microbench: $(STAMP)
+	$(THREADS) $(BIN)/python -m mpc_bench.microbench

@@ -1,0 +1,63 @@
+"""Micro-benchmark of one PMP iteration at N = 16 (issue target: at most 40 µs).
+
+``python -m mpc_bench.microbench`` (or ``make microbench``) times the hot-path gradient
+(:meth:`Problem.grad_z`, what one PMP iteration costs besides an axpy) against the step-by-step
+costate recursion (a Python loop over k), both on the same state, median of repeated blocks.
+Benchmark, not test: nothing asserts on these numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from .problem import Problem, ProblemConfig, desired_velocity
+from .robot import cob3
+
+
+def _median_us(fn, n_inner: int, n_outer: int) -> float:
+    times = []
+    for _ in range(n_outer):
+        t = time.perf_counter_ns()
+        for _ in range(n_inner):
+            fn()
+        times.append((time.perf_counter_ns() - t) / n_inner / 1e3)
+    return float(np.median(times))
+
+
+def pmp_iteration_times(N: int = 16, n_inner: int = 500, n_outer: int = 21) -> dict[str, float]:
+    pr = Problem(ProblemConfig(N=N), cob3().singular_points())
+    x0 = np.array([0.7, 0.6, 1.0, 0.5])  # inside an influence region: every term is active
+    xd = desired_velocity(x0, (1.5, 0.9), pr.cfg)
+    U = np.random.default_rng(0).normal(size=(N, 2))
+    Z0 = pr.free_response(x0)
+    K = 0.065
+
+    def vectorised():
+        U[:] -= K * pr.grad_z(Z0, xd, U) * 0.0  # same work, U unchanged so every call is alike
+
+    def loop():
+        pr.gradient_costate(x0, xd, U)
+
+    return {
+        "N": N,
+        "pmp_iteration_vectorised_us": _median_us(vectorised, n_inner, n_outer),
+        "pmp_iteration_python_loop_us": _median_us(loop, max(1, n_inner // 20), n_outer),
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--N", type=int, default=16)
+    a = ap.parse_args(argv)
+    r = pmp_iteration_times(a.N)
+    print(f"one PMP iteration, N = {r['N']}:")
+    print(f"  vectorised (condensed costate)  {r['pmp_iteration_vectorised_us']:8.1f} µs")
+    print(f"  Python loop over k (eq. 16)     {r['pmp_iteration_python_loop_us']:8.1f} µs")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,228 @@
+"""Command line: outputs of run/solve/list, and every user mistake → one line, exit status 2."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from mpc_bench.cli import main
+
+SCEN_OK = """description = "cli test"
+duration = 0.2
+[[setpoints]]
+t = 0.0
+rho = 0.3
+phi = 1.0
+theta = 0.3
+"""
+
+
+def _err_line(capsys):
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert "Traceback" not in err[0]
+    return err[0]
+
+
+def _write(tmp_path, text, name="s.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return str(p)
+
+
+BAD_SCENARIOS = {
+    "missing_key": SCEN_OK.replace("duration = 0.2\n", ""),
+    "unknown_key": SCEN_OK.replace("duration = 0.2", "duration = 0.2\ncolour = 1"),
+    "nan": SCEN_OK.replace("phi = 1.0", "phi = nan"),
+    "theta_range": SCEN_OK.replace("theta = 0.3", "theta = 1.7"),
+    "negative_time": SCEN_OK.replace("t = 0.0", "t = -1.0"),
+    "unsorted": SCEN_OK + "[[setpoints]]\nt = 0.1\nrho = 0.3\nphi = 0\ntheta = 0\n"
+    "[[setpoints]]\nt = 0.05\nrho = 0.3\nphi = 0\ntheta = 0\n",
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_SCENARIOS))
+def test_bad_scenario_file(tmp_path, capsys, case):
+    path = _write(tmp_path, BAD_SCENARIOS[case])
+    rc = main(["run", "--scenario", path, "--controller", "pmp", "--out", str(tmp_path)])
+    assert rc == 2
+    assert "s.toml" in _err_line(capsys)
+
+
+@pytest.mark.parametrize(
+    "argv, word",
+    [
+        (["run", "--scenario", "nope", "--controller", "pmp"], "nope"),
+        (["run", "--scenario", "fig4_four_targets", "--controller", "nope"], "nope"),
+        (["run", "--scenario", "fig4_four_targets", "--controller", "pmp", "--set", "K=0"], "K"),
+        (["run", "--scenario", "fig4_four_targets", "--controller", "pmp", "--set", "K=-1"], "K"),
+        (["run", "--scenario", "fig4_four_targets", "--controller", "pmp", "--set", "N=0"], "N"),
+        (["run", "--scenario", "fig4_four_targets", "--controller", "pmp", "--set", "zz=1"], "zz"),
+        (["run", "--scenario", "fig4_four_targets", "--controller", "pmp", "--set", "N=x"], "N"),
+        (
+            ["solve", "--controller", "pmp", "--state", "0", "0", "0", "0", "--target", "0", "2"],
+            "theta",
+        ),
+        (
+            [
+                "solve",
+                "--controller",
+                "pmp",
+                "--state",
+                "0",
+                "0",
+                "0",
+                "0",
+                "--target",
+                "0",
+                "0",
+                "--set",
+                "qp_backend",
+            ],
+            "KEY=VALUE",
+        ),
+    ],
+)
+def test_user_mistakes_one_line_exit_2(capsys, tmp_path, argv, word):
+    if argv[0] == "run":
+        argv = [*argv, "--out", str(tmp_path)]
+    assert main(argv) == 2
+    assert word in _err_line(capsys)
+
+
+def test_argparse_mistake_is_one_line(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["run", "--scenario", "fig4_four_targets"])
+    assert e.value.code == 2
+    _err_line(capsys)
+
+
+def test_no_traceback_in_a_real_process(tmp_path):
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "mpc_bench.cli",
+            "run",
+            "--scenario",
+            "nope",
+            "--controller",
+            "pmp",
+            "--out",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert p.returncode == 2
+    assert p.stderr.count("\n") == 1 and "Traceback" not in p.stderr
+
+
+def test_solve_json_has_every_field(capsys):
+    rc = main(
+        [
+            "solve",
+            "--controller",
+            "pmp",
+            "--state",
+            "0.5",
+            "0.5",
+            "0",
+            "0",
+            "--target",
+            "1.5",
+            "0.9",
+            "--json",
+        ]
+    )
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    for k in ("x0", "target", "xdot_d", "U", "cost", "status", "iterations", "solve_time_s"):
+        assert k in out
+    assert np.shape(out["U"]) == (16, 2)
+    cfg = out["config"]
+    for k in (
+        "dt",
+        "N",
+        "Q",
+        "R",
+        "mu",
+        "r0",
+        "a",
+        "b",
+        "eps",
+        "delta",
+        "x_max",
+        "singular_points",
+        "K",
+        "iterations",
+    ):
+        assert k in cfg
+    assert np.shape(cfg["Q"]) == (4, 4) and np.shape(cfg["R"]) == (2, 2)
+    assert np.shape(cfg["singular_points"]) == (8, 2)
+    assert cfg["Q"][0][0] == pytest.approx(6 * cfg["Q"][2][2])  # q11 = kp q33
+    assert cfg["K"] == 0.065 and cfg["N"] == 16
+
+
+def test_solve_set_changes_config(capsys):
+    main(
+        [
+            "solve",
+            "--controller",
+            "pmp",
+            "--state",
+            "0",
+            "0",
+            "0",
+            "0",
+            "--target",
+            "1",
+            "0",
+            "--set",
+            "N=5",
+            "--set",
+            "K=0.01",
+            "--json",
+        ]
+    )
+    out = json.loads(capsys.readouterr().out)
+    assert np.shape(out["U"]) == (5, 2) and out["config"]["K"] == 0.01
+
+
+def test_run_writes_trace_and_json(tmp_path, capsys):
+    path = _write(tmp_path, SCEN_OK)
+    rc = main(["run", "--scenario", path, "--controller", "pmp", "--out", str(tmp_path / "o")])
+    assert rc == 0
+    assert "time p50" in capsys.readouterr().out
+    d = tmp_path / "o" / "s__pmp"
+    rec = json.loads((d / "run.json").read_text())
+    for k in (
+        "time_p50_s",
+        "time_p99_s",
+        "time_max_s",
+        "deadline_misses",
+        "steer_rate_peak_cmd",
+        "steer_rate_peak_actual",
+        "r_min",
+        "success",
+        "reach_times_s",
+    ):
+        assert k in rec["metrics"]
+    assert rec["settings"]["K"] == 0.065 and "packages" in rec["environment"]
+    lines = (d / "trace.csv").read_text().splitlines()
+    assert len(lines) == 1 + 10  # header + 0.2 s / 20 ms
+    assert not list((tmp_path / "o").rglob("*.tmp"))
+
+
+def test_list_shows_scenarios_controllers_settings(capsys):
+    assert main(["list", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    names = {s["name"] for s in out["scenarios"]}
+    assert {"fig4_four_targets", "fig5_singular_passes"} <= names
+    assert {c["name"] for c in out["controllers"]} >= {"pmp"}
+    keys = {s["key"]: s for s in out["settings"]}
+    assert keys["K"]["default"] == 0.065 and keys["N"]["unit"] == "steps"
