@@ -1,0 +1,97 @@
+"""The regression gate (`mpc-bench regress`): it catches a slowdown and a changed figure.
+
+The gate test is the one place where timings are asserted, as the issue asks: the baseline and the
+check are measured in the same test process, and the slowdown hook makes pmp several times slower
+than its own median step, far outside the 1.5× threshold.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from mpc_bench.cli import main
+from mpc_bench.errors import ConfigError
+from mpc_bench.regress import SLOWDOWN_ENV, compare_entry, parse_slowdown
+
+
+@pytest.fixture(scope="module")
+def baseline(tmp_path_factory):
+    path = tmp_path_factory.mktemp("regress") / "baseline.json"
+    assert main(["regress", "--update", "--baseline", str(path), "--controllers", "pmp"]) == 0
+    return path
+
+
+def _entry(path):
+    return json.loads(path.read_text())["controllers"]["pmp"]
+
+
+def test_update_writes_every_figure(baseline):
+    data = json.loads(baseline.read_text())
+    e = data["controllers"]["pmp"]
+    assert e["norm_time_median"] > 0
+    assert e["iterations"] > 0 and e["closed_loop_cost"] > 0
+    assert isinstance(e["reach_times_s"], list)
+    assert "packages" in data["environment"]
+    assert not list(baseline.parent.glob("*.tmp"))
+
+
+@pytest.mark.slow
+def test_unchanged_code_passes(baseline, capsys):
+    assert main(["regress", "--baseline", str(baseline), "--controllers", "pmp"]) == 0
+    assert "regress: ok" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_slowdown_fails_the_gate(baseline, monkeypatch, capsys):
+    # pmp steps take ~0.35 ms here; +2 ms of busy-wait is ~6× its median step
+    monkeypatch.setenv(SLOWDOWN_ENV, "pmp=0.002")
+    assert main(["regress", "--baseline", str(baseline), "--controllers", "pmp"]) == 1
+    out = capsys.readouterr().out
+    assert "FAIL" in out and "norm_time_median" in out
+
+
+@pytest.mark.slow
+def test_changed_deterministic_figure_fails(baseline, tmp_path, capsys):
+    data = json.loads(baseline.read_text())
+    data["controllers"]["pmp"]["closed_loop_cost"] *= 1 + 1e-4
+    edited = tmp_path / "edited.json"
+    edited.write_text(json.dumps(data))
+    assert main(["regress", "--baseline", str(edited), "--controllers", "pmp"]) == 1
+    assert "closed_loop_cost" in capsys.readouterr().out
+
+
+def test_missing_baseline_is_one_line_exit_2(tmp_path, capsys):
+    rc = main(["regress", "--baseline", str(tmp_path / "nope.json"), "--controllers", "pmp"])
+    assert rc == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "regress --update" in err[0]
+
+
+def test_unknown_controller_is_one_line_exit_2(baseline, capsys):
+    assert main(["regress", "--baseline", str(baseline), "--controllers", "nope"]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_compare_entry_rules():
+    base = {
+        "norm_time_median": 1.0,
+        "iterations": 10,
+        "closed_loop_cost": 100.0,
+        "reach_times_s": [0.5, None],
+    }
+    same = dict(base, norm_time_median=1.4, closed_loop_cost=100.0 * (1 + 1e-9))
+    assert compare_entry(same, base, 1.5) == []
+    assert compare_entry(dict(base, norm_time_median=1.6), base, 1.5)
+    assert compare_entry(dict(base, iterations=11), base, 1.5)
+    assert compare_entry(dict(base, closed_loop_cost=100.01), base, 1.5)
+    assert compare_entry(dict(base, reach_times_s=[0.5, 1.0]), base, 1.5)
+    assert compare_entry(dict(base, reach_times_s=[0.501, None]), base, 1.5)
+
+
+def test_parse_slowdown():
+    assert parse_slowdown("pmp=0.002, ipopt=0") == {"pmp": 0.002, "ipopt": 0.0}
+    assert parse_slowdown("") == {}
+    with pytest.raises(ConfigError):
+        parse_slowdown("pmp=fast")
