@@ -1,0 +1,107 @@
+"""QP backends of the ``sqp`` controllers: a registry by name, filled by guarded imports.
+
+Every backend has the same interface, built for one QP size n::
+
+    backend = make_qp_backend(name, n)
+    d, ok, solver_time_s = backend.solve(P, q)        # min ½dᵀPd + qᵀd, optional lb/ub on d
+
+with P dense and symmetric (n, n), ``ok`` False when the backend did not solve the QP, and
+``solver_time_s`` the backend-reported time of that solve (nan where none is reported).
+
+``osqp`` is OSQP used directly (one persistent solver, ``update()`` per QP); the others go
+through qpsolvers.  A backend that is not installed is "unavailable, install X", never an
+ImportError: only :func:`make_qp_backend` raises, with :class:`~mpc_bench.errors.SolverNotFound`
+and one line.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from ...errors import SolverNotFound
+
+
+def _osqp_factory(n: int, **opts):
+    from .osqp_ import OSQPBackend
+
+    return OSQPBackend(n, **opts)
+
+
+def _qpsolvers_factory(name: str) -> Callable[..., Any]:
+    def make(n: int, **opts):
+        from .qpsolvers_ import QPSolversBackend
+
+        return QPSolversBackend(name, n, **opts)
+
+    return make
+
+
+def _osqp_available() -> bool:
+    from .osqp_ import available
+
+    return available()
+
+
+def _qpsolvers_available(name: str) -> Callable[[], bool]:
+    def check() -> bool:
+        from .qpsolvers_ import available
+
+        return available(name)
+
+    return check
+
+
+#: name -> (factory(n, **opts), availability check, install hint)
+BACKENDS: dict[str, tuple[Callable[..., Any], Callable[[], bool], str]] = {
+    "osqp": (_osqp_factory, _osqp_available, "pip install osqp (a core dependency of mpc_bench)"),
+    **{
+        name: (
+            _qpsolvers_factory(name),
+            _qpsolvers_available(name),
+            f"pip install 'mpc_bench[{name}]'",
+        )
+        for name in ("daqp", "proxqp", "quadprog", "piqp", "clarabel", "highs")
+    },
+    "qpsolvers-osqp": (
+        _qpsolvers_factory("qpsolvers-osqp"),
+        _qpsolvers_available("qpsolvers-osqp"),
+        "pip install qpsolvers osqp (core dependencies of mpc_bench)",
+    ),
+}
+
+
+def qp_backend_names() -> list[str]:
+    """Every known backend name, installed or not."""
+    return list(BACKENDS)
+
+
+def qp_backend_available(name: str) -> tuple[bool, str]:
+    """(installed here, install hint); unknown names give (False, the list of known names)."""
+    if name not in BACKENDS:
+        return False, f"unknown QP backend {name!r}; choose one of: {', '.join(BACKENDS)}"
+    _, check, hint = BACKENDS[name]
+    try:
+        ok = bool(check())
+    except Exception:  # a broken optional install counts as missing, never as a crash
+        ok = False
+    return ok, ("" if ok else hint)
+
+
+def make_qp_backend(name: str, n: int, **opts):
+    """A backend for QPs of size n, or SolverNotFound (one line) if unknown or not installed."""
+    if name not in BACKENDS:
+        raise SolverNotFound(f"unknown QP backend {name!r}; choose one of: {', '.join(BACKENDS)}")
+    ok, hint = qp_backend_available(name)
+    if not ok:
+        raise SolverNotFound(f"QP backend {name!r} is not installed; install it with: {hint}")
+    factory = BACKENDS[name][0]
+    try:
+        return factory(n, **opts)
+    except ImportError as exc:
+        raise SolverNotFound(
+            f"QP backend {name!r} failed to import ({exc}); reinstall it with: {BACKENDS[name][2]}"
+        ) from None
+
+
+__all__ = ["BACKENDS", "make_qp_backend", "qp_backend_available", "qp_backend_names"]

@@ -9,14 +9,28 @@ is built per QP.
 
 Constraints.  The step QP has none; OSQP always has a constraint matrix, so A = I with bounds
 ±inf (OSQP clips them to its OSQP_INFTY = 1e30 and treats the rows as loose, with ρ at its
-minimum).  ADMM then reduces to a proximal-point iteration with σ = 1e-6 and reaches 1e-9 in one
-or two iterations; polishing solves the reduced KKT system exactly.  Finite box bounds on the
-step can be passed per QP (``lb``/``ub``), which is all the identity A is for.
+minimum).  ADMM then reduces to a proximal-point iteration with σ = 1e-6 and, with the
+over-relaxation switched off (``alpha = 1``; OSQP's default 1.6 makes the error contract only by
+|1 - α| = 0.6 per iteration here, about 40 iterations to 1e-9), it reaches 1e-12 in 2-3
+iterations.  Finite box bounds on the step can be passed per QP (``lb``/``ub``), which is all the
+identity A is for.
+
+Polishing is off.  With no active constraint (always the case for the unconstrained step, and
+for a box that does not bind) OSQP 1.1.3 prints "Polishing not needed - no active set detected"
+on stdout on every solve even with ``verbose=False``, and polishing would not change the
+solution then; with a binding box, ADMM at eps 1e-9 (no time limit) is accurate enough.
 
 Determinism.  OSQP adapts ρ on a wall-clock schedule by default, so two identical runs can
-differ; here ``adaptive_rho_interval`` is an integer (25) with ``adaptive_rho_fraction = 0``, and
-there is no time limit (OSQP's default 1e10 s), so the same sequence of QPs gives the same
-iterates bit for bit.  Warm starting is on: each QP starts from the previous QP's solution.
+differ; here ``adaptive_rho_interval`` is a fixed integer (25 iterations), and there is no time
+limit (OSQP's default 1e10 s), so the same sequence of QPs gives the same iterates bit for bit.
+``adaptive_rho_fraction`` (the wall-clock fraction) is only read when the interval is 0; OSQP
+1.1.3 rejects the value 0 for it ("must be positive"), so it keeps its default.  Warm starting
+is on: each QP starts from the previous QP's solution.
+
+Scaling is off (``scaling = 0``): with loose rows the iteration is a proximal-point step whose
+convergence does not depend on the conditioning of P, OSQP's Ruiz equilibration would be fixed
+from the setup-time P anyway, and re-scaling a new P costs ~18 µs of the ~24 µs per ``update``
+(and left errors of ~2e-7 at eps 1e-9 in a prototype, against 2e-13 unscaled).
 
 Tolerances: ``eps_abs = eps_rel = 1e-9`` by default (converged ``sqp`` needs gradients ~1e-9
 relative; the RTI variant uses the same settings, and with the loose rows this costs nothing).
@@ -33,12 +47,13 @@ DEFAULT_SETTINGS = {
     "verbose": False,
     "eps_abs": 1e-9,
     "eps_rel": 1e-9,
-    "polishing": True,
+    "polishing": False,  # it prints a line per solve when nothing is active (module docstring)
+    "alpha": 1.0,
     "warm_starting": True,
     "adaptive_rho": True,
     "adaptive_rho_interval": 25,
-    "adaptive_rho_fraction": 0.0,
     "check_termination": 1,
+    "scaling": 0,
     "max_iter": 4000,
 }
 
@@ -88,6 +103,12 @@ class OSQPBackend:
         self._solver = osqp.OSQP()
         self._solver.setup(P, np.zeros(n), A, self._minf, self._inf, **opts)
         self.last_info = None
+        # The Python wrapper's update()/solve() cost ~10 µs per QP in bookkeeping (a namespace of
+        # every info field, the derivative cache); the hot path calls the bound C solver object
+        # it wraps instead, when this osqp version has the expected one (checked here once).
+        ext = getattr(self._solver, "_solver", None)
+        need = ("update_data_vec", "update_data_mat", "solve", "info", "solution")
+        self._ext = ext if all(hasattr(ext, a) for a in need) else None
 
     def solve(self, P, q, lb=None, ub=None):
         s = self._solver
@@ -103,14 +124,20 @@ class OSQPBackend:
         elif self._bounded:
             s.update(q=q, l=self._minf, u=self._inf, Px=self._Px)
             self._bounded = False
+        elif self._ext is not None:
+            self._ext.update_data_vec(q=q, l=None, u=None)
+            self._ext.update_data_mat(P_x=self._Px, P_i=None, A_x=None, A_i=None)
         else:
             s.update(q=q, Px=self._Px)
-        res = s.solve(raise_error=False)
-        info = res.info
+        if self._ext is not None:
+            self._ext.solve()
+            info = self._ext.info
+            x = np.array(self._ext.solution.x)
+        else:
+            res = s.solve(raise_error=False)
+            info = res.info
+            x = np.array(res.x)
         self.last_info = info
         t = info.update_time + info.solve_time + info.polish_time
-        ok = info.status_val in self._status_ok
-        x = res.x
-        if ok and not np.isfinite(x).all():
-            ok = False
-        return x.copy(), ok, (t if math.isfinite(t) else math.nan)
+        ok = info.status_val in self._status_ok and bool(np.isfinite(x).all())
+        return x, ok, (t if math.isfinite(t) else math.nan)

@@ -1,0 +1,150 @@
+"""Any installed qpsolvers backend as an SQP step solver (daqp, proxqp, quadprog, piqp, ...).
+
+qpsolvers builds a fresh solver object on every call, so there is no persistent warm start here
+(the OSQP backend in :mod:`.osqp_` is the persistent one).  What this module does take care of:
+
+- matrix format: dense backends (daqp, quadprog, proxqp's dense backend) get dense numpy arrays,
+  sparse ones (clarabel, piqp's sparse backend, highs, osqp) a CSC matrix built from the dense P
+  with a precomputed full pattern (no scipy conversion of a dense array per QP).  Dense backends
+  got 4-5x slower with sparse input, and quadprog rejects it (SOLVER_NOTES);
+- tolerances: tight and explicit per backend (qpsolvers' OSQP default has a relative error of
+  about 8e-3); the active-set methods (daqp, quadprog, highs) solve this unconstrained QP exactly;
+- silence: ``verbose=False`` everywhere and HiGHS' ``output_flag`` off.  HiGHS also prints a
+  banner from C++ at the first ``Highs()`` construction of a process, whatever the options; the
+  backend swallows it at build time by constructing one instance with file descriptor 1
+  redirected to /dev/null (never in the per-step path);
+- constraints: the step QP has none, but clarabel (and mosek, scs) hand unconstrained QPs to
+  SciPy's LSQR instead of solving them, so every backend gets the trivial box |d| ≤ ``BOX``
+  (1e4 rad/s², far above any step the SQP takes) unless the caller passes bounds.
+
+``solver_time_s`` is qpsolvers' ``Solution.solve_time``: the wall time of the backend's solve call
+alone, without qpsolvers' problem conversion (``build_time``).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import warnings
+
+import numpy as np
+
+#: trivial box on the step [rad/s²] when the caller gives no bounds (see the module docstring)
+BOX = 1e4
+
+#: per qpsolvers solver: (qpsolvers name, dense?, options passed to it)
+SOLVERS: dict[str, tuple[str, bool, dict]] = {
+    "daqp": ("daqp", True, {}),
+    "quadprog": ("quadprog", True, {}),
+    "proxqp": ("proxqp", True, {"backend": "dense", "eps_abs": 1e-10, "eps_rel": 0.0}),
+    "piqp": ("piqp", False, {"backend": "sparse", "eps_abs": 1e-10, "eps_rel": 1e-12}),
+    "clarabel": (
+        "clarabel",
+        False,
+        {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "tol_ktratio": 1e-8},
+    ),
+    "highs": (
+        "highs",
+        False,
+        {
+            "output_flag": False,
+            "primal_feasibility_tolerance": 1e-10,
+            "dual_feasibility_tolerance": 1e-10,
+            # HiGHS regularises QPs by 1e-7 by default (errors ~1e-6 here); P is positive
+            # definite (H_quad >= r I), so no regularisation is needed
+            "qp_regularization_value": 0.0,
+        },
+    ),
+    "qpsolvers-osqp": (
+        "osqp",
+        False,
+        # no polishing: nothing is ever active, and OSQP 1.1.3 then prints "Polishing not needed"
+        {"eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": False, "max_iter": 20000},
+    ),
+}
+
+
+def available(name: str) -> bool:
+    """Whether qpsolvers is importable and reports the backend of ``name`` as installed."""
+    try:
+        import qpsolvers
+    except ImportError:
+        return False
+    return SOLVERS[name][0] in qpsolvers.available_solvers
+
+
+class QPSolversBackend:
+    """Dense QPs of a fixed size n through ``qpsolvers.solve_problem``.
+
+    ``solve(P, q, lb=None, ub=None) -> (d, ok, solver_time_s)`` minimises ½dᵀPd + qᵀd with P the
+    dense symmetric (n, n) matrix.
+    """
+
+    def __init__(self, name: str, n: int, **options):
+        import qpsolvers
+
+        self._qpsolvers = qpsolvers
+        self.name = name
+        self.n = n
+        self.solver, self.dense, opts = SOLVERS[name]
+        self.options = {**opts, **options}
+        self._lb = np.full(n, -BOX)
+        self._ub = np.full(n, BOX)
+        if self.solver == "highs":
+            _swallow_highs_banner()
+        if not self.dense:
+            import scipy.sparse as sp
+
+            self._sp = sp
+            self._indices = np.tile(np.arange(n, dtype=np.int32), n)
+            self._indptr = np.arange(0, n * n + 1, n, dtype=np.int32)
+
+    def solve(self, P, q, lb=None, ub=None):
+        P = np.asarray(P, dtype=float)
+        if self.dense:
+            Pm = P
+        else:
+            # full symmetric pattern, column-major data (P is symmetric: row-major ravel works)
+            Pm = self._sp.csc_matrix(
+                (P.ravel().copy(), self._indices, self._indptr), shape=(self.n, self.n)
+            )
+        problem = self._qpsolvers.Problem(
+            Pm,
+            np.asarray(q, dtype=float),
+            lb=self._lb if lb is None else np.asarray(lb, float),
+            ub=self._ub if ub is None else np.asarray(ub, float),
+        )
+        with warnings.catch_warnings():
+            # qpsolvers warns on every non-optimal exit; the caller records the failure
+            warnings.simplefilter("ignore")
+            sol = self._qpsolvers.solve_problem(
+                problem, solver=self.solver, verbose=False, **self.options
+            )
+        x = sol.x
+        ok = bool(sol.found) and x is not None and np.isfinite(x).all()
+        t = getattr(sol, "solve_time", None)
+        t = float(t) if t is not None and math.isfinite(t) else math.nan
+        return (np.array(x, dtype=float) if ok else np.full(self.n, np.nan)), ok, t
+
+
+_HIGHS_BANNER_DONE = False
+
+
+def _swallow_highs_banner() -> None:
+    """Construct one ``highspy.Highs()`` with C-level stdout at /dev/null (once per process)."""
+    global _HIGHS_BANNER_DONE
+    if _HIGHS_BANNER_DONE:
+        return
+    import highspy
+
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 1)
+            highspy.Highs()
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+    _HIGHS_BANNER_DONE = True

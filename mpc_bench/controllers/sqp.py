@@ -1,0 +1,314 @@
+"""``sqp`` and ``sqp-rti``: sequential quadratic programming on the smoothed cost (SPEC §5).
+
+The decision variable is the condensed input sequence vec(U) (2N, axis-major:
+[u_φ,0 … u_φ,N-1, u_θ,0 … u_θ,N-1], as :meth:`Problem.hessian_quadratic`).  There are no
+constraints, so one SQP iteration is a Newton-type step with a convex model:
+
+    d = argmin ½ dᵀ H d + ∇J(U)ᵀ d,    H = H_quad + Σ_k G_p,kᵀ H_pot,k G_p,k
+
+- ``H_quad`` (tracking and input terms) is exact and constant: computed once in the build;
+- ``∇J`` is exact (:meth:`Problem.cost_grad_z`);
+- ``H_pot,k`` is a positive semi-definite 2×2 model of the potentials' Hessian at stage k (the
+  exact one is indefinite across the ring around each singular point, SOLVER_NOTES), chosen by
+  the ``hessian`` setting:
+
+  * ``gauss-newton``: write each potential as a squared residual, J_i = ½ s_i² with
+    s_i = √(2 J_i), and keep ∇s_i ∇s_iᵀ = ∇J_i ∇J_iᵀ / (2 J_i), summed over i.  For the smoothed
+    J_i = μ w³/(w+δ) this is μ w (2w+3δ)² / (2 (w+δ)³) · ∇w ∇wᵀ with ∇w = −S/ρ³,
+    S = (Δφ/a², Δθ/b²): finite everywhere and zero outside r0;
+  * ``psd``: the exact 2×2 Hessian (:meth:`Problem.potential_hessian`) with its negative
+    eigenvalue clipped to zero (closed form for 2×2 matrices, vectorised over k).
+
+  G_p,k is row k of the position block of the condensing matrix (:attr:`Problem.G`), so the
+  (a, b) block of the mapped term is G_pᵀ diag(H_pot[:, a, b]) G_p.
+
+The step is then accepted by a backtracking Armijo line search on the true smoothed cost
+(c = 1e-4, at most ``MAX_HALVINGS`` = 20 halvings); if no step length decreases the cost the
+plan is kept as it is, so an iteration never increases J.
+
+``sqp`` iterates to convergence (at most ``sqp_iterations``): it stops with status ``ok`` when
+‖∇J‖∞ ≤ 1e-9·max(1, |J|), when the accepted step ‖ΔU‖∞ ≤ 1e-9·max(1, ‖U‖∞), or when the line
+search finds no decrease while the predicted one, −∇Jᵀd, is below float64 resolution of J
+(2.2e-13·max(1, |J|)); else ``max_iter``.  (The gradient floor set by rounding is about
+√(2.2e-16·|J|·λ(H)), ~1e-6 for J ~ 1e4, so the tolerance is relative to |J|.)
+``sqp-rti`` is the real-time iteration: exactly one QP and one line search per control step
+(status ``ok``).  Both warm start from the previous plan shifted by one step and always work on
+the smoothed cost (the ``potential`` setting is ignored: the original potential has no Hessian at
+r = r0 and is infinite at r = 0).
+
+A QP backend that fails (reports failure, returns non-finite values or raises) makes the step
+``failed``: the step returns the warm start (the shifted previous plan), which is also the next
+warm start; the closed loop goes on.  ``solver_time_s`` sums the backend-reported QP times of the
+step (nan if the backend reports none).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .base import Controller, StepResult, shift_plan
+from .qp import make_qp_backend, qp_backend_available
+
+#: Armijo sufficient-decrease constant and the cap on step halvings of the line search
+ARMIJO_C = 1e-4
+MAX_HALVINGS = 20
+#: relative convergence tolerance of converged ``sqp`` (gradient and step, ∞-norm)
+TOL = 1e-9
+#: a predicted decrease ∇Jᵀd below ROUNDING·|J| cannot be seen by the line search (float64)
+ROUNDING = 1e3 * np.finfo(float).eps
+#: up to this horizon the stage-Hessian map is one precomputed (3N × 4N²) matrix (N = 40: 15 MB)
+DENSE_MAP_MAX_N = 40
+TWO_PI = 2.0 * np.pi
+
+
+class SQPController(Controller):
+    name = "sqp"
+    description = "SQP to convergence on the smoothed cost (Gauss-Newton/PSD potential Hessian)"
+    scopes = ("sqp",)
+    #: one QP per step (real-time iteration) instead of iterating to convergence
+    rti = False
+
+    @classmethod
+    def available(cls) -> tuple[bool, str]:
+        return qp_backend_available("osqp")
+
+    # ---------------------------------------------------------------- build
+    def _build(self) -> None:
+        pr = self.eval_problem
+        N = self.cfg.N
+        self.n = 2 * N
+        self.max_iter = 1 if self.rti else int(self.settings["sqp_iterations"])
+        self.hessian = str(self.settings["hessian"])
+        self.backend_name = str(self.settings["qp_backend"])
+        self._Hq = pr.hessian_quadratic()
+        self._Gp = np.ascontiguousarray(pr.G[:N])
+        self._GpT = np.ascontiguousarray(self._Gp.T)
+        self._G = pr.G
+        self._H = self._Hq.copy()
+        self._h = np.empty((3, N))  # (h00, h01, h11) of the potential model per stage
+        self._q = np.empty(self.n)
+        self._C0 = np.ascontiguousarray(pr.C[:, 0])
+        self._C1 = np.ascontiguousarray(pr.C[:, 1])
+        self._rq = np.array([self.cfg.r, self.cfg.r])
+        self._qv = np.array([self.cfg.q33, self.cfg.q44])
+        if N <= DENSE_MAP_MAX_N:
+            # vec(H_pot) = [h00 h01 h11] @ L: the map of the stage Hessians into vec(U) space,
+            # one (3N × 4N²) matmul per QP instead of three products and block copies
+            T = np.einsum("kj,kl->kjl", self._Gp, self._Gp)
+            L = np.zeros((3, N, 2 * N, 2 * N))
+            L[0, :, :N, :N] = T
+            L[1, :, :N, N:] = T
+            L[1, :, N:, :N] = T
+            L[2, :, N:, N:] = T
+            self._L = L.reshape(3 * N, 4 * N * N)
+            self._Hq_flat = self._Hq.ravel().copy()
+            self._H_flat = self._H.reshape(-1)
+        else:
+            self._L = None
+            self._M = np.empty((3 * N, N))  # [G_pᵀ diag(h00); G_pᵀ diag(h01); G_pᵀ diag(h11)]
+            self._Hm = np.empty((3 * N, N))  # self._M @ G_p
+        kwargs = {"P0": self._Hq} if self.backend_name == "osqp" else {}
+        self.qp = make_qp_backend(self.backend_name, self.n, **kwargs)
+
+    def _reset(self) -> None:
+        self._U = np.zeros((self.cfg.N, 2))
+
+    # ---------------------------------------------------------------- model
+    def _potential_hessian_psd(self, P, out=None) -> np.ndarray:
+        """(h00, h01, h11) as rows of a (3, len(P)) array: the PSD 2×2 potential model per point.
+
+        Writes into ``out`` (default: the controller's (3, N) buffer)."""
+        h = self._h if out is None else out
+        if self.hessian == "psd":
+            H = self.eval_problem.potential_hessian(P)
+            h[0], h[1], h[2] = psd_clip_2x2(H[:, 0, 0], H[:, 0, 1], H[:, 1, 1])
+            return h
+        return self._gauss_newton(P, h)
+
+    def potential_hessian_model(self, P) -> np.ndarray:
+        """The PSD model of the potentials' Hessian at each point of P (n, 2): (n, 2, 2)."""
+        P = np.asarray(P, dtype=float)
+        h = self._potential_hessian_psd(P, np.empty((3, P.shape[0])))
+        return np.stack([np.stack([h[0], h[1]], -1), np.stack([h[1], h[2]], -1)], -2)
+
+    def _gauss_newton(self, P, h) -> np.ndarray:
+        """Σ_i ∇s_i ∇s_iᵀ with J_i = ½ s_i² (module docstring), per stage: rows h00, h01, h11.
+
+        Written on (N, 2M) arrays per component, which is about 1.5x faster in numpy than the
+        (N, 2M, 2) layout of :class:`Problem` for N = 16.
+        """
+        cfg = self.cfg
+        dphi = P[:, 0:1] - self._C0
+        dphi -= TWO_PI * np.ceil((dphi - np.pi) / TWO_PI)  # wrap to (-π, π], as wrap_angle
+        dth = P[:, 1:2] - self._C1
+        s0 = dphi * (1.0 / cfg.a**2)
+        s1 = dth * (1.0 / cfg.b**2)
+        r2 = dphi * s0
+        r2 += dth * s1
+        r2 += cfg.eps**2
+        inv_rho = 1.0 / np.sqrt(r2)
+        w = np.maximum(inv_rho - 1.0 / cfg.r0, 0.0)
+        wd = 1.0 / (w + cfg.delta)
+        t = 2.0 * w + 3.0 * cfg.delta
+        ir3 = inv_rho * inv_rho * inv_rho
+        # μ w (2w+3δ)² / (2 (w+δ)³) · ∇w∇wᵀ,  ∇w∇wᵀ = S Sᵀ / ρ⁶
+        c = (0.5 * cfg.mu) * w * t * t * (wd * wd * wd) * (ir3 * ir3)
+        cs0 = c * s0
+        np.einsum("ki,ki->k", cs0, s0, out=h[0])
+        np.einsum("ki,ki->k", cs0, s1, out=h[1])
+        np.einsum("ki,ki->k", c * s1, s1, out=h[2])
+        return h
+
+    def qp_hessian(self, U, Z0) -> np.ndarray:
+        """H = H_quad + mapped PSD potential Hessians at U (2N × 2N, a reused buffer)."""
+        N = self.cfg.N
+        P = Z0[:N] + self._Gp @ U
+        h = self._potential_hessian_psd(P)
+        if self._L is not None:
+            np.matmul(h.reshape(-1), self._L, out=self._H_flat)
+            np.add(self._H_flat, self._Hq_flat, out=self._H_flat)
+            return self._H
+        M, GpT = self._M, self._GpT
+        np.multiply(GpT, h[0], out=M[:N])
+        np.multiply(GpT, h[1], out=M[N : 2 * N])
+        np.multiply(GpT, h[2], out=M[2 * N :])
+        np.matmul(M, self._Gp, out=self._Hm)
+        H, Hq, Hm = self._H, self._Hq, self._Hm
+        np.add(Hq[:N, :N], Hm[:N], out=H[:N, :N])
+        np.add(Hq[N:, N:], Hm[2 * N :], out=H[N:, N:])
+        H[:N, N:] = Hm[N : 2 * N]
+        H[N:, :N] = Hm[N : 2 * N].T
+        return H
+
+    def _cost(self, Z0, xdot_d, U) -> float:
+        """Smoothed J(U) given the free response (as Problem.cost, without recomputing Z0)."""
+        N = self.cfg.N
+        Z = Z0 + self._G @ U
+        ev = Z[N:] - xdot_d
+        J = 0.5 * float((U * U * self._rq).sum()) + 0.5 * float((ev * ev * self._qv).sum())
+        return J + float(self.eval_problem.potential(Z[:N], "smoothed").sum())
+
+    # ---------------------------------------------------------------- step
+    def _solve(self, x0, target, xdot_d) -> StepResult:
+        pr = self.eval_problem
+        N = self.cfg.N
+        warm = shift_plan(self._U)
+        Z0 = pr.free_response(x0)
+        U = warm
+        J, g = pr.cost_grad_z(Z0, xdot_d, U)
+        q = self._q
+        solver_time = 0.0
+        timed = False
+        halvings = 0
+        status = "max_iter"
+        it = 0
+        for it in range(1, self.max_iter + 1):
+            if not self.rti and float(np.abs(g).max()) <= TOL * max(1.0, abs(J)):
+                status, it = "ok", it - 1
+                break
+            H = self.qp_hessian(U, Z0)
+            q.reshape(2, N).T[:] = g
+            try:
+                d, ok, t = self.qp.solve(H, q)
+            except Exception as exc:  # a backend must never take the run down (SPEC §11)
+                d, ok, t = None, False, math.nan
+                err = f"{type(exc).__name__}: {exc}"
+            else:
+                err = "" if ok else "QP backend reported failure"
+            if math.isfinite(t):
+                solver_time += t
+                timed = True
+            if ok and not np.isfinite(d).all():
+                ok, err = False, "QP backend returned non-finite values"
+            if not ok:
+                return self._failed(x0, xdot_d, warm, it, solver_time if timed else math.nan, err)
+            D = d.reshape(2, N).T  # vec(U) is axis-major: a view, no copy
+            slope = float(q @ d)  # directional derivative ∇Jᵀd (< 0 for a descent step)
+            alpha, accepted = 1.0, False
+            for _ in range(MAX_HALVINGS + 1):
+                Ut = U + alpha * D
+                if self.rti:  # the gradient at the new plan is not needed
+                    Jt, gt = self._cost(Z0, xdot_d, Ut), None
+                else:
+                    Jt, gt = pr.cost_grad_z(Z0, xdot_d, Ut)
+                if Jt <= J + ARMIJO_C * alpha * slope and math.isfinite(Jt):
+                    accepted = True
+                    break
+                alpha *= 0.5
+                halvings += 1
+            if not accepted:
+                # No decrease along d: keep U (J never increases).  If the predicted decrease is
+                # below what J can resolve in float64, U is converged to rounding level.
+                if self.rti or -slope <= ROUNDING * max(1.0, abs(J)):
+                    status = "ok"
+                break
+            step = alpha * float(np.abs(D).max())
+            if gt is not None:
+                g = gt
+            U, J = Ut, Jt
+            if self.rti:
+                status = "ok"
+                break
+            if step <= TOL * max(1.0, float(np.abs(U).max())):
+                status = "ok"
+                break
+        self._U = U
+        return StepResult(
+            u=U[0].copy(),
+            status=status,
+            iterations=it,
+            cost=J,
+            xdot_d=xdot_d,
+            U=U,
+            X=self.problem.predict(x0, U),
+            solver_time_s=solver_time if timed else math.nan,
+            info={
+                "qp_backend": self.backend_name,
+                "hessian": self.hessian,
+                "halvings": halvings,
+                # ∞-norm of ∇J at the returned plan (converged sqp) or at the warm start (rti)
+                "grad_inf": float(np.abs(g).max()),
+            },
+        )
+
+    def _failed(self, x0, xdot_d, warm, it, solver_time, err) -> StepResult:
+        self._U = warm
+        return StepResult(
+            u=warm[0].copy(),
+            status="failed",
+            iterations=it,
+            cost=self.smoothed_cost(x0, xdot_d, warm),
+            xdot_d=xdot_d,
+            U=warm,
+            X=self.problem.predict(x0, warm),
+            solver_time_s=solver_time,
+            info={"qp_backend": self.backend_name, "hessian": self.hessian, "error": err},
+        )
+
+
+class SQPRTIController(SQPController):
+    name = "sqp-rti"
+    description = "SQP real-time iteration: one QP + line search per step on the smoothed cost"
+    rti = True
+
+
+def psd_clip_2x2(a, b, c):
+    """Eigen-clip symmetric 2×2 matrices [[a, b], [b, c]] (arrays) to PSD: negative λ → 0.
+
+    With λ₁ ≥ λ₂ the eigenvalues: λ₂ ≥ 0 keeps the matrix, λ₁ ≤ 0 gives zero, and otherwise the
+    result is λ₁ v₁v₁ᵀ with v₁v₁ᵀ = (H − λ₂ I)/(λ₁ − λ₂).
+    """
+    a, b, c = np.asarray(a, float), np.asarray(b, float), np.asarray(c, float)
+    m = 0.5 * (a + c)
+    s = np.sqrt((0.5 * (a - c)) ** 2 + b * b)
+    l1, l2 = m + s, m - s
+    mixed = (l2 < 0.0) & (l1 > 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = np.where(mixed, l1 / (2.0 * s), 0.0)
+    keep = l2 >= 0.0
+    ra = np.where(keep, a, f * (a - l2))
+    rb = np.where(keep, b, f * b)
+    rc = np.where(keep, c, f * (c - l2))
+    return ra, rb, rc
