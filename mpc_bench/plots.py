@@ -138,6 +138,7 @@ def fig3_landscape(
     settings: Mapping[str, Any] | None = None,
     *,
     goal: tuple[float, float] = FIG3_GOAL,
+    preset_name: str = "paper",
     resolution: int = 400,
     path: str | os.PathLike[str] | None = None,
 ) -> Figure:
@@ -145,11 +146,12 @@ def fig3_landscape(
 
     U = ½ k_p |e|² to ``goal`` plus η Σ_i (1/r_i − 1/r0)² of every singular point (the original
     form, :func:`mpc_bench.controllers.pf.potential_field`) with the parameters of the PF
-    preset ``settings["pf_preset"]`` (default ``paper``: k_p = 6, η = 8, r0 = 1.4, a = 0.5,
-    b = 0.15, as in the figure).  Colours: log scale, U clipped to [U_MIN, U_MAX].  Saves a PNG
+    preset ``preset_name`` (default ``paper``: k_p = 6, η = 8, r0 = 1.4, a = 0.5, b = 0.15, as
+    in the figure's caption, whatever the ``pf_preset`` setting of the closed-loop runs).  Colours: log scale, U clipped to [U_MIN, U_MAX].  Saves a PNG
     to ``path`` if given.
     """
-    name = str((settings or {}).get("pf_preset", "paper"))
+    del settings  # kept for a uniform signature; the figure's parameters are the preset's
+    name = preset_name
     p = pf_preset(name)
     C = np.asarray(robot.singular_points(), dtype=float)
     phi = np.linspace(-math.pi, math.pi, 2 * resolution + 1)
@@ -358,9 +360,11 @@ def run_traces(
 
     Settings are the defaults, then the scenario's ``x_max``, then ``settings_overrides``.
     """
+    from .run import run_settings
+
     sc = load_scenario(scenario) if isinstance(scenario, str | os.PathLike) else scenario
     robot = load_undercarriage(sc.robot)
-    settings = resolve({"x_max": sc.x_max}, dict(settings_overrides or {}))
+    settings = run_settings(sc, dict(settings_overrides or {}))
     traces = {
         name: simulate(sc, robot, settings, build_controller(name, settings, robot))
         for name in controllers

@@ -31,6 +31,8 @@ def robot():
 
 
 def make(robot, **settings) -> PFController:
+    """A pf controller; the hand-computed cases below use the paper's first-order preset."""
+    settings.setdefault("pf_preset", "paper")
     return build_controller("pf", resolve(settings), robot)
 
 
@@ -39,6 +41,8 @@ def test_registry_and_presets(robot):
     assert isinstance(pf, PFController)
     assert pf.name == "pf" and pf.plans is False
     assert pf.preset_name == "paper"
+    # the suite's default is the robot's own [PotFieldCtrl] preset (README, "pf")
+    assert build_controller("pf", resolve(), robot).preset_name == "cob3-ini"
     assert set(PF_PRESETS) == {"paper", "cob3-ini"}
     keys = ("order", "kp", "eta", "r0", "a", "b")
     assert [PF_PRESETS["paper"][k] for k in keys] == [1, 6.0, 8.0, 1.4, 0.5, 0.15]

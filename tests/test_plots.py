@@ -68,7 +68,7 @@ def test_fig3_landscape(robot, tmp_path):
 
 
 def test_fig3_other_preset(robot):
-    fig = plots.fig3_landscape(robot, {"pf_preset": "cob3-ini"}, resolution=40)
+    fig = plots.fig3_landscape(robot, preset_name="cob3-ini", resolution=40)
     ax = fig.axes[0]
     assert "cob3-ini" in ax.get_title()
     e = influence(ax)[0]
