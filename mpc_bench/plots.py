@@ -147,8 +147,8 @@ def fig3_landscape(
     U = ½ k_p |e|² to ``goal`` plus η Σ_i (1/r_i − 1/r0)² of every singular point (the original
     form, :func:`mpc_bench.controllers.pf.potential_field`) with the parameters of the PF
     preset ``preset_name`` (default ``paper``: k_p = 6, η = 8, r0 = 1.4, a = 0.5, b = 0.15, as
-    in the figure's caption, whatever the ``pf_preset`` setting of the closed-loop runs).  Colours: log scale, U clipped to [U_MIN, U_MAX].  Saves a PNG
-    to ``path`` if given.
+    in the figure's caption, whatever the ``pf_preset`` setting of the closed-loop runs).
+    Colours: log scale, U clipped to [U_MIN, U_MAX].  Saves a PNG to ``path`` if given.
     """
     del settings  # kept for a uniform signature; the figure's parameters are the preset's
     name = preset_name

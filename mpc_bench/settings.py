@@ -116,7 +116,7 @@ _OTHER = [
     ),
     Setting(
         "sqp_iterations",
-        20,
+        100,
         "-",
         "maximum SQP iterations per step of converged `sqp`",
         int,
@@ -135,11 +135,11 @@ _OTHER = [
     # --- pf (SPEC §5.1)
     Setting(
         "pf_preset",
-        "paper",
+        "cob3-ini",
         "-",
-        "potential-field preset: paper | cob3-ini",
+        "potential-field preset: cob3-ini (robot [PotFieldCtrl]) | paper (Fig. 3)",
         str,
-        choices=("paper", "cob3-ini"),
+        choices=("cob3-ini", "paper"),
         scope="pf",
     ),
     # --- closed loop (SPEC §6)

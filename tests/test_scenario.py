@@ -98,7 +98,7 @@ def test_shipped_scenario_loads_and_validates(name):
     assert s.name == name
     assert s.path is not None and s.path.endswith(f"{name}.toml")
     assert s.description.strip()
-    assert 6.0 <= s.duration <= 12.0
+    assert 6.0 <= s.duration <= 16.0
     assert s.x_max == pytest.approx(math.pi)
     assert s.setpoints
     times = [sp.t for sp in s.setpoints]
@@ -134,9 +134,10 @@ def test_fig5_toggles_pass_through_singular_regions():
     s = load_scenario("fig5_singular_passes")
     goals = [(sp.phi, sp.theta) for sp in s.setpoints]
     crossing = [_segment_min_r(p0, p1, pts) < 1.0 for p0, p1 in zip(goals, goals[1:], strict=False)]
-    assert sum(crossing) >= 8
+    # every toggle crosses; only the switch between the two pairs does not
+    assert sum(crossing) == len(goals) - 2
     gaps = np.diff([sp.t for sp in s.setpoints])
-    assert np.all((gaps >= 0.5) & (gaps <= 1.5))
+    assert np.all((gaps >= 1.5) & (gaps <= 2.5))  # a hold long enough to reach each target
 
 
 def test_trap_target_straight_behind_singular_point():
