@@ -1,0 +1,251 @@
+"""`mpc-bench compare`: gap, success and timing tables of result directories, or two side by side.
+
+Every argument is a run directory (holding ``run.json``), a bench output folder, or any folder
+holding several: ``run.json`` files are searched recursively.  Runs are grouped by scenario ×
+controller × config; each group pools the per-step values of its traces (``trace.csv``): the
+relative gap (median, p95, max over the steps where it was computed), the per-step wall time
+(p50, p99, max), deadline misses (summed) and the success rate (fraction of runs with
+``metrics.success``).  ``--against OTHER`` adds a second result set and the change: the ratio
+this / other for times, the difference this − other for gaps, success rate and misses.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import MpcBenchError
+
+KEY = ("scenario", "controller", "config")
+GAP_KEYS = ("gap_rel_median", "gap_rel_p95", "gap_rel_max")
+TIME_KEYS = ("time_p50_s", "time_p99_s", "time_max_s")
+VALUE_KEYS = (*GAP_KEYS, "success_rate", *TIME_KEYS, "deadline_misses", "runs")
+
+
+def add_arguments(p) -> None:
+    p.add_argument(
+        "results",
+        nargs="*",
+        default=["results"],
+        help="run dirs, bench output dirs or folders holding several (default results)",
+    )
+    p.add_argument("--json", action="store_true", help="print a JSON list of rows")
+    p.add_argument("--against", default=None, metavar="OTHER", help="a second result set")
+
+
+def find_runs(paths) -> list[Path]:
+    """Every run.json under the given paths (sorted, without duplicates)."""
+    found: dict[Path, None] = {}
+    for p in paths:
+        path = Path(p)
+        if not path.exists():
+            raise MpcBenchError(f"{path} does not exist; give a run or bench output folder")
+        if path.is_file():
+            if path.name != "run.json":
+                raise MpcBenchError(f"{path} is not a run.json nor a folder holding runs")
+            found[path.resolve()] = None
+            continue
+        for f in sorted(path.rglob("run.json")):
+            found[f.resolve()] = None
+    if not found:
+        raise MpcBenchError(
+            f"no run.json found under {', '.join(map(str, paths))}; run `mpc-bench bench` "
+            "or `mpc-bench run` first"
+        )
+    return list(found)
+
+
+def _pct(x: np.ndarray, q: float) -> float | None:
+    x = x[np.isfinite(x)]
+    return float(np.percentile(x, q)) if x.size else None
+
+
+def _max(x: np.ndarray) -> float | None:
+    x = x[np.isfinite(x)]
+    return float(x.max()) if x.size else None
+
+
+def summarise(paths) -> list[dict[str, Any]]:
+    """One row per scenario × controller × config (module docstring)."""
+    from .report import read_trace
+
+    groups: dict[tuple, list] = defaultdict(list)
+    for f in find_runs(paths):
+        try:
+            rec = json.loads(f.read_text())
+        except (OSError, ValueError) as exc:
+            raise MpcBenchError(
+                f"{f} is not a readable run JSON ({exc}); rerun that cell"
+            ) from None
+        key = (rec.get("scenario"), rec.get("controller"), rec.get("config_name", "default"))
+        groups[key].append((f.parent, rec))
+    rows = []
+
+    def order(kv):
+        s, c, cfg = (str(k) for k in kv[0])
+        return s, c, cfg != "default", cfg
+
+    for key, runs in sorted(groups.items(), key=order):
+        walls, gaps, misses, success = [], [], 0, 0
+        fallback = None
+        for d, rec in runs:
+            m = rec.get("metrics", {})
+            success += bool(m.get("success"))
+            misses += int(m.get("deadline_misses") or 0)
+            try:
+                tr = read_trace(d / rec.get("trace_csv", "trace.csv"), ("wall_time_s", "gap_rel"))
+                walls.append(tr["wall_time_s"])
+                gaps.append(tr["gap_rel"])
+            except (OSError, ValueError, KeyError):
+                fallback = m  # no trace: the run's own summary (exact for a single run)
+        row = dict(zip(KEY, key, strict=True))
+        if walls and fallback is None:
+            w, g = np.concatenate(walls), np.concatenate(gaps)
+            row.update(
+                gap_rel_median=_pct(g, 50),
+                gap_rel_p95=_pct(g, 95),
+                gap_rel_max=_max(g),
+                time_p50_s=_pct(w, 50),
+                time_p99_s=_pct(w, 99),
+                time_max_s=_max(w),
+            )
+        else:
+            m = fallback if len(runs) == 1 else {}
+            defined = bool(m.get("gap_defined"))
+            for k in (*GAP_KEYS, *TIME_KEYS):
+                v = m.get(k) if (defined or k in TIME_KEYS) else None
+                row[k] = None if v is None or not math.isfinite(v) else float(v)
+        row["success_rate"] = success / len(runs)
+        row["deadline_misses"] = misses
+        row["runs"] = len(runs)
+        rows.append(row)
+    return rows
+
+
+def side_by_side(rows, other) -> list[dict[str, Any]]:
+    """Rows of both sets joined on the key, with ``*_against`` and the change."""
+    a = {tuple(r[k] for k in KEY): r for r in rows}
+    b = {tuple(r[k] for k in KEY): r for r in other}
+    out = []
+    for key in list(a) + [k for k in b if k not in a]:
+        ra, rb = a.get(key, {}), b.get(key, {})
+        row = dict(zip(KEY, key, strict=True))
+        for k in VALUE_KEYS:
+            x, y = ra.get(k), rb.get(k)
+            row[k], row[f"{k}_against"] = x, y
+            if k == "runs":
+                continue
+            if k in TIME_KEYS:
+                row[f"{k}_ratio"] = x / y if x is not None and y else None
+            else:
+                row[f"{k}_diff"] = x - y if x is not None and y is not None else None
+        out.append(row)
+    return out
+
+
+def _g(x) -> str:
+    return "undefined" if x is None else f"{x:.3g}"
+
+
+def _ms(x) -> str:
+    return "-" if x is None else f"{x * 1e3:.3f}"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    w = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(header)]
+    lines = ["  ".join(h.ljust(w[i]) for i, h in enumerate(header))]
+    lines.append("  ".join("-" * n for n in w))
+    lines += ["  ".join(c.ljust(w[i]) for i, c in enumerate(r)) for r in rows]
+    return "\n".join(lines)
+
+
+def _label(r) -> str:
+    return r["controller"] if r["config"] == "default" else f"{r['controller']} [{r['config']}]"
+
+
+def format_rows(rows) -> str:
+    header = [
+        "scenario",
+        "controller",
+        "runs",
+        "gap median",
+        "gap p95",
+        "gap max",
+        "success",
+        "p50 [ms]",
+        "p99 [ms]",
+        "max [ms]",
+        "misses",
+    ]
+    body = [
+        [
+            str(r["scenario"]),
+            _label(r),
+            str(r["runs"]),
+            *(_g(r[k]) for k in GAP_KEYS),
+            f"{r['success_rate']:.2f}",
+            *(_ms(r[k]) for k in TIME_KEYS),
+            str(r["deadline_misses"]),
+        ]
+        for r in rows
+    ]
+    return _table(header, body)
+
+
+def format_side_by_side(rows) -> str:
+    def pair(r, k, fmt, change):
+        a = fmt(r[k]) if r["runs"] is not None else "absent"
+        b = fmt(r[f"{k}_against"]) if r["runs_against"] is not None else "absent"
+        if change == "ratio":
+            c = r.get(f"{k}_ratio")
+            return f"{a} / {b} ({'-' if c is None else f'{c:.2f}×'})"
+        c = r.get(f"{k}_diff")
+        return f"{a} / {b} ({'-' if c is None else f'{c:+.3g}'})"
+
+    header = [
+        "scenario",
+        "controller",
+        "gap median (diff)",
+        "gap p95 (diff)",
+        "gap max (diff)",
+        "success (diff)",
+        "p50 [ms] (ratio)",
+        "p99 [ms] (ratio)",
+        "max [ms] (ratio)",
+        "misses (diff)",
+    ]
+    body = []
+    for r in rows:
+        body.append(
+            [
+                str(r["scenario"]),
+                _label(r),
+                *(pair(r, k, _g, "diff") for k in GAP_KEYS),
+                pair(r, "success_rate", lambda x: "-" if x is None else f"{x:.2f}", "diff"),
+                *(pair(r, k, _ms, "ratio") for k in TIME_KEYS),
+                pair(r, "deadline_misses", lambda x: "-" if x is None else str(x), "diff"),
+            ]
+        )
+    return _table(header, body)
+
+
+def main(args) -> int:
+    from .io import to_jsonable
+
+    rows = summarise(args.results)
+    if args.against is not None:
+        rows = side_by_side(rows, summarise([args.against]))
+    if args.json:
+        print(json.dumps(to_jsonable(rows), indent=2))
+        return 0
+    if args.against is not None:
+        print(f"{' '.join(args.results)} / {args.against}: this / other (change)")
+        print(format_side_by_side(rows))
+    else:
+        print(format_rows(rows))
+    return 0

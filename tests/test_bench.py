@@ -1,0 +1,181 @@
+"""`mpc-bench bench`: a tiny matrix in worker processes, failures recorded, resume, the report."""
+
+from __future__ import annotations
+
+import csv
+import json
+import re
+
+import pytest
+
+from mpc_bench import bench
+from mpc_bench.cli import main
+from mpc_bench.errors import SolverError
+
+SCENARIO = """# A 1-second copy of the fig4_four_targets format for tests.
+description = "test: one target, one second"
+robot = "cob3"
+duration = 1.0
+x_max = 3.141592653589793
+
+[initial]
+rho = 0.3
+phi = 0.0
+theta = 0.0
+
+[[setpoints]]
+t = 0.0
+rho = 0.3
+phi = 0.4
+theta = 0.3
+"""
+
+
+@pytest.fixture()
+def scenario(tmp_path):
+    path = tmp_path / "tiny.toml"
+    path.write_text(SCENARIO)
+    return str(path)
+
+
+def _bench(scenario, out, *extra):
+    argv = ["bench", "--scenarios", scenario, "--out", str(out), "--no-progress"]
+    return main([*argv, "--gap-every", "10", *extra])
+
+
+def _rows(out):
+    with (out / "results.csv").open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _check_report(text):
+    lines = text.splitlines()
+    for i, line in enumerate(lines):
+        starts_table = line.startswith("|") and (i == 0 or not lines[i - 1].startswith("|"))
+        if starts_table:  # exactly: heading, blank line, table
+            assert lines[i - 1] == "" and lines[i - 2].startswith("## "), lines[i - 2 : i + 1]
+            assert not lines[i - 3].startswith("#") or lines[i - 3] == ""
+
+
+@pytest.mark.slow
+def test_tiny_matrix_in_processes(scenario, tmp_path, capsys):
+    out = tmp_path / "out"
+    # the 'bad' config names a QP backend that does not exist: its sqp cell fails
+    rc = _bench(
+        scenario, out, "--controllers", "pmp,sqp", "--jobs", "2",
+        "--config", "default", "--config", "bad=qp_backend=nope",
+    )  # fmt: skip
+    assert rc == 0
+    rows = _rows(out)
+    assert set(rows[0]) >= {"scenario", "controller", "config", "metric", "value", "unit"}
+    got = {(r["controller"], r["config"], r["metric"]): r for r in rows}
+    for ctrl in ("pmp", "sqp"):
+        for m in ("time_p50_s", "deadline_misses", "closed_loop_cost", "gap_rel_median", "r_min"):
+            float(got[(ctrl, "default", m)]["value"])  # numbers parse as floats
+    assert float(got[("pmp", "default", "success")]["value"]) in (0.0, 1.0)
+    failed = got[("sqp", "bad", "cell_failed")]
+    assert failed["status"] == "failed" and "nope" in failed["error"]
+    assert ("pmp", "bad", "time_p50_s") in got  # the bench went on
+
+    steps = list(csv.DictReader((out / "steps.csv").open(newline="")))
+    assert {r["controller"] for r in steps} == {"pmp", "sqp"}
+    assert len([r for r in steps if r["controller"] == "pmp" and r["config"] == "default"]) == 50
+
+    text = (out / "report.md").read_text()
+    _check_report(text)
+    m = re.search(r"## Runtime: shifted geometric mean.*relative.*\n\n((?:\|.*\n)+)", text)
+    assert m and "1.00" in m.group(1)
+    assert "undefined" not in m.group(1)
+    assert "## Relative optimality gap" in text and "## Closed-loop metrics" in text
+    assert "sqp [bad] | failed" in text
+    assert (out / "figures" / "bench" / "step_time.png").stat().st_size > 0
+    assert not list(out.rglob("*.tmp"))
+    run = json.loads((out / "runs" / "tiny__pmp" / "run.json").read_text())
+    assert run["settings"]["gap_every"] == 10 and run["config_name"] == "default"
+
+    # --resume skips every finished cell and re-runs only the failed one
+    capsys.readouterr()
+    before = (out / "runs" / "tiny__pmp" / "run.json").stat().st_mtime_ns
+    rc = _bench(
+        scenario, out, "--controllers", "pmp,sqp", "--jobs", "2",
+        "--config", "default", "--config", "bad=qp_backend=nope", "--resume",
+    )  # fmt: skip
+    assert rc == 0
+    assert "1 to run, 3 resumed" in capsys.readouterr().err
+    assert (out / "runs" / "tiny__pmp" / "run.json").stat().st_mtime_ns == before
+    assert ("pmp", "default", "time_p50_s") in {
+        (r["controller"], r["config"], r["metric"]) for r in _rows(out)
+    }
+
+    # changed settings are not the same cell: resume re-runs it
+    capsys.readouterr()
+    _bench(scenario, out, "--controllers", "pmp", "--jobs", "1", "--set", "K=0.05", "--resume")
+    assert "1 to run, 0 resumed" in capsys.readouterr().err
+
+
+def test_raising_controller_is_a_failed_cell(scenario, tmp_path, monkeypatch):
+    """In-process (--jobs 1) so that the monkeypatch reaches the cell."""
+    import mpc_bench.run as run_mod
+
+    real = run_mod.run_cell
+
+    def run_cell(sc, controller, *a, **kw):
+        if controller == "pf":
+            raise SolverError("boom")
+        return real(sc, controller, *a, **kw)
+
+    monkeypatch.setattr(run_mod, "run_cell", run_cell)
+    out = tmp_path / "out"
+    assert _bench(scenario, out, "--controllers", "pf,pmp", "--jobs", "1", "--gap-every", "0") == 0
+    rows = _rows(out)
+    fail = [r for r in rows if r["status"] == "failed"]
+    assert [(r["controller"], r["metric"]) for r in fail] == [("pf", "cell_failed")]
+    assert "SolverError: boom" in fail[0]["error"]
+    assert any(r["controller"] == "pmp" and r["metric"] == "success" for r in rows)
+    text = (out / "report.md").read_text()
+    _check_report(text)
+    # the failed cell is charged the budget: pmp is the best (1.00), pf far behind
+    line = next(x for x in text.splitlines() if x.startswith("| pf |"))
+    assert float(line.split("|")[2]) > 1.0
+
+
+def test_keyboard_interrupt_keeps_finished_and_exits_130(scenario, tmp_path, monkeypatch):
+    import mpc_bench.run as run_mod
+
+    real = run_mod.run_cell
+
+    def run_cell(sc, controller, *a, **kw):
+        if controller == "pf":
+            raise KeyboardInterrupt
+        return real(sc, controller, *a, **kw)
+
+    monkeypatch.setattr(run_mod, "run_cell", run_cell)
+    out = tmp_path / "out"
+    rc = _bench(scenario, out, "--controllers", "pmp,pf", "--jobs", "1", "--gap-every", "0")
+    assert rc == 130
+    assert (out / "runs" / "tiny__pmp" / "run.json").is_file()
+    assert "| pf | cancelled |" in (out / "report.md").read_text().replace("tiny | ", "")
+    assert not list(out.rglob("*.tmp"))
+
+
+@pytest.mark.parametrize(
+    "argv, word",
+    [
+        (["--controllers", "nope"], "nope"),
+        (["--config", "a=K=-1"], "K"),
+        (["--config", "a", "--config", "a"], "differ"),
+        (["--jobs", "0"], "--jobs"),
+        (["--scenarios", "no_such_scenario"], "no_such_scenario"),
+    ],
+)
+def test_user_mistakes_one_line_exit_2(tmp_path, capsys, argv, word):
+    rc = main(["bench", "--out", str(tmp_path / "o"), "--no-progress", *argv])
+    assert rc == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and word in err[0]
+    assert not (tmp_path / "o").exists()
+
+
+def test_parse_config():
+    assert bench.parse_config("fast=K=0.1,N=8") == ("fast", {"K": 0.1, "N": 8})
+    assert bench.parse_config("default") == ("default", {})
