@@ -44,7 +44,7 @@ WORKLOAD_SCENARIO = "fig4_four_targets"
 STATE_STRIDE = 5  #: replay every 5th state of the closed loop (500 steps -> 100 states)
 ROUNDS = 5  #: timed replay rounds (after one warm-up round)
 CHUNK = 10  #: controller steps between two calibration chunks
-CAL_UNITS = 4  #: calibration units per calibration chunk
+CAL_UNITS = 5  #: calibration units per calibration chunk (the first one is a warm-up)
 RTOL = 1e-6  #: relative tolerance of closed-loop cost and reach times
 ATOL = 1e-9  #: absolute tolerance of the same [s or cost units]
 SLOWDOWN_ENV = "MPC_BENCH_TEST_SLOWDOWN"
@@ -93,7 +93,9 @@ def calibration_unit() -> float:
 
 
 def _time_calibration(n: int, out: list[float]) -> None:
-    for _ in range(n):
+    # the first unit after a controller chunk runs on caches the controller left behind
+    calibration_unit()
+    for _ in range(n - 1):
         t = time.perf_counter_ns()
         calibration_unit()
         out.append((time.perf_counter_ns() - t) * 1e-9)
