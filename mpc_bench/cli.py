@@ -22,6 +22,7 @@ MODULE_COMMANDS = {
     "regress": ("mpc_bench.regress", "CI regression gate on normalised solve time"),
     "tune": ("mpc_bench.tune", "sweep K, N, iterations (or any setting) in closed loop"),
     "plot": ("mpc_bench.plot_cli", "figures: the paper's Fig. 3-5 or any scenario"),
+    "claims": ("mpc_bench.claims", "the paper's claims in numbers: pmp against pf per scenario"),
 }
 
 

@@ -12,9 +12,9 @@ then ``os.replace``), so a reader never sees a half-written file.  No CLI parsin
 
 from __future__ import annotations
 
+import io
 import math
 import os
-import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -28,6 +28,7 @@ from matplotlib.patches import Ellipse
 from .controllers import build_controller
 from .controllers.pf import potential_field
 from .controllers.pf import preset as pf_preset
+from .io import atomic_write_bytes
 from .robot import load_undercarriage
 from .scenario import Scenario, load_scenario
 from .settings import resolve
@@ -60,24 +61,16 @@ def new_figure(figsize=(10.0, 6.0)) -> Figure:
     return fig
 
 
-def save_figure(fig: Figure, path: str | os.PathLike[str], dpi: int = 120) -> Path:
-    """Write ``fig`` as PNG to ``path`` atomically; returns the path.
+def png_bytes(fig: Figure, dpi: int = 120) -> bytes:
+    """The figure as PNG bytes (for notebooks: ``IPython.display.Image(png_bytes(fig))``)."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi)
+    return buf.getvalue()
 
-    The PNG goes to a temporary file in the same folder first and replaces ``path`` in one
-    ``os.replace``; on any error the temporary file is removed and the error re-raised.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fig.savefig(fh, format="png", dpi=dpi)
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; a figure is for everyone to read
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+
+def save_figure(fig: Figure, path: str | os.PathLike[str], dpi: int = 120) -> Path:
+    """Write ``fig`` as PNG to ``path`` atomically (:func:`mpc_bench.io.atomic_write_bytes`)."""
+    return atomic_write_bytes(path, png_bytes(fig, dpi))
 
 
 # --------------------------------------------------------------------------------------------

@@ -169,6 +169,14 @@ class Scenario:
             return SetPoint(0.0, *self.initial)
         return self.setpoints[i - 1]
 
+    def truncated(self, duration: float) -> Scenario:
+        """The same scenario cut to ``duration`` [s] (set points after it dropped): for quick
+        runs such as the notebooks' test mode."""
+        if not 0 < duration:
+            raise ScenarioError(f"{self.name}: truncated duration {duration} must be > 0")
+        sps = tuple(sp for sp in self.setpoints if sp.t < duration)
+        return replace(self, duration=min(duration, self.duration), setpoints=sps)
+
     def to_dict(self) -> dict[str, Any]:
         """Plain-data form (JSON/TOML friendly) for result records.
 

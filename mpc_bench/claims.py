@@ -1,0 +1,196 @@
+"""The paper's claims in numbers: `pmp` against `pf`, per scenario (issue 5, SPEC §5.1, §8).
+
+The paper claims that its MPC (1) reaches the set points as fast as the potential-field
+controller, (2) moves much more smoothly (the PF oscillates near the repulsive potentials),
+(3) with significantly lower steering rates, and (4) keeps the commanded steering rates well
+under 10 rad/s on the Fig. 5 run.  This module turns closed-loop metrics into that comparison:
+one row per scenario × controller, and a verdict per claim computed from the numbers, never
+written by hand.  Verdict rules (README, "The paper's claims"):
+
+- *as fast*: the mean reach time of `pmp` is within ``SPEED_TOL`` (25 %) of the PF's, counted
+  over the set points both reach, and `pmp` reaches at least as many set points (with no set
+  point reached by both, the one that reaches more is the faster; undecided if equal);
+- *smoother*: fewer oscillations (sign changes of φ̇ plus θ̇) **and** lower RMS Δu;
+- *lower steering rates*: lower peak **and** lower RMS commanded steering rate;
+- *well under 10 rad/s*: the peak commanded steering rate of `pmp` on `fig5_singular_passes`
+  is below ``WELL_UNDER`` (8 rad/s, i.e. at least 20 % under the module limit).
+
+`mpc-bench claims` runs the closed loops itself; the bench report builds the same table from
+the bench's run records.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+from .metrics import oscillations
+
+SPEED_TOL = 0.25
+WELL_UNDER = 8.0
+#: the PF variants compared: (label, pf_preset)
+PF_VARIANTS = (("pf", "cob3-ini"), ("pf-paper", "paper"))
+
+COLUMNS = (
+    ("scenario", "scenario"),
+    ("controller", "controller"),
+    ("reached", "set points reached"),
+    ("reach_mean_s", "mean reach time [s]"),
+    ("oscillations", "oscillations"),
+    ("du_rms", "RMS Δu [rad/s²]"),
+    ("steer_peak", "peak cmd steer rate [rad/s]"),
+    ("steer_rms", "RMS cmd steer rate [rad/s]"),
+    ("r_min", "min r_i"),
+    ("inside_r0_s", "time inside r0 [s]"),
+)
+
+
+def claims_row(scenario: str, controller: str, m: Mapping[str, Any]) -> dict[str, Any]:
+    rts = [t for t in m["reach_times_s"] if t is not None]
+    return {
+        "scenario": scenario,
+        "controller": controller,
+        "reached": f"{len(rts)}/{len(m['reach_times_s'])}",
+        "reach_times_s": list(m["reach_times_s"]),
+        "reach_mean_s": sum(rts) / len(rts) if rts else math.nan,
+        "oscillations": oscillations(m),
+        "du_rms": m["du_rms"],
+        "steer_peak": m["steer_rate_peak_cmd"],
+        "steer_rms": m["steer_rate_rms_cmd"],
+        "r_min": m["r_min"],
+        "inside_r0_s": m["time_inside_r0_s"],
+    }
+
+
+def _common_reach(a: Mapping, b: Mapping) -> tuple[float, float, int, int]:
+    ra, rb = a["reach_times_s"], b["reach_times_s"]
+    both = [(x, y) for x, y in zip(ra, rb, strict=True) if x is not None and y is not None]
+    na = sum(x is not None for x in ra)
+    nb = sum(y is not None for y in rb)
+    if not both:
+        return math.nan, math.nan, na, nb
+    return (sum(x for x, _ in both) / len(both), sum(y for _, y in both) / len(both), na, nb)
+
+
+def verdicts(metrics: Mapping[tuple[str, str], Mapping[str, Any]], pf: str = "pf"):
+    """Per scenario, the verdict of each claim for `pmp` against controller label ``pf``.
+
+    ``metrics`` maps (scenario, controller label) to a run's metrics.  Returns a list of dicts
+    with the scenario, the claim, ``holds`` (True/False/None when undecidable) and the numbers
+    it rests on.
+    """
+    out = []
+    for sc in sorted({s for s, _ in metrics}):
+        a, b = metrics.get((sc, "pmp")), metrics.get((sc, pf))
+        if a is None or b is None:
+            continue
+        ta, tb, na, nb = _common_reach(a, b)
+        if math.isnan(ta):  # no set point reached by both: whoever reaches more is faster
+            fast = None if na == nb else bool(na > nb)
+        else:
+            fast = bool(ta <= (1 + SPEED_TOL) * tb and na >= nb)
+        out.append(
+            {
+                "scenario": sc,
+                "claim": "as fast",
+                "holds": fast,
+                "evidence": f"mean reach {ta:.2f} s vs {tb:.2f} s over common set points; "
+                f"reached {na} vs {nb}",
+            }
+        )
+        oa, ob = oscillations(a), oscillations(b)
+        out.append(
+            {
+                "scenario": sc,
+                "claim": "smoother",
+                "holds": bool(oa < ob and a["du_rms"] < b["du_rms"]),
+                "evidence": f"oscillations {oa} vs {ob}; RMS du {a['du_rms']:.2f} vs "
+                f"{b['du_rms']:.2f}",
+            }
+        )
+        pa, pb = a["steer_rate_peak_cmd"], b["steer_rate_peak_cmd"]
+        sa, sb = a["steer_rate_rms_cmd"], b["steer_rate_rms_cmd"]
+        out.append(
+            {
+                "scenario": sc,
+                "claim": "lower steering rates",
+                "holds": bool(pa < pb and sa < sb),
+                "evidence": f"peak {pa:.2f} vs {pb:.2f} rad/s; RMS {sa:.2f} vs {sb:.2f}",
+            }
+        )
+        if sc == "fig5_singular_passes":
+            out.append(
+                {
+                    "scenario": sc,
+                    "claim": "pmp well under 10 rad/s",
+                    "holds": bool(pa < WELL_UNDER),
+                    "evidence": f"peak commanded {pa:.2f} rad/s (threshold {WELL_UNDER:g})",
+                }
+            )
+    return out
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return "–" if math.isnan(v) else f"{v:.3g}"
+    return str(v)
+
+
+def markdown(
+    rows: Iterable[Mapping[str, Any]], verdict_sets: Mapping[str, Iterable[Mapping[str, Any]]]
+) -> str:
+    """The numbers, then one verdict table per PF variant, each after a one-line title."""
+    lines = ["### The paper's claims: pmp against pf, per scenario", ""]
+    lines.append("| " + " | ".join(h for _, h in COLUMNS) + " |")
+    lines.append("|" + "---|" * len(COLUMNS))
+    for r in rows:
+        lines.append("| " + " | ".join(_fmt(r[k]) for k, _ in COLUMNS) + " |")
+    for pf, vs in verdict_sets.items():
+        lines += ["", f"### Verdicts: pmp against {pf}", ""]
+        lines.append("| scenario | claim | holds | evidence |")
+        lines.append("|---|---|---|---|")
+        for v in vs:
+            holds = {True: "yes", False: "**no**", None: "undecided"}[v["holds"]]
+            lines.append(f"| {v['scenario']} | {v['claim']} | {holds} | {v['evidence']} |")
+    return "\n".join(lines) + "\n"
+
+
+def run_claims(scenarios: Iterable[str]) -> tuple[list[dict], dict]:
+    """Closed loops of pmp and both PF presets on each scenario → (rows, metrics by key)."""
+    from .run import run_cell
+
+    metrics: dict[tuple[str, str], dict] = {}
+    rows = []
+    for sc in scenarios:
+        runs = [("pmp", "pmp", {})] + [(lab, "pf", {"pf_preset": p}) for lab, p in PF_VARIANTS]
+        for label, ctrl, over in runs:
+            out = run_cell(sc, ctrl, over)
+            metrics[(out.scenario.name, label)] = out.metrics
+            rows.append(claims_row(out.scenario.name, label, out.metrics))
+    return rows, metrics
+
+
+# ------------------------------------------------------------------------------ command
+def add_arguments(p) -> None:
+    p.add_argument(
+        "--scenarios", default="all", help="comma-separated scenario names, or 'all' (default)"
+    )
+    p.add_argument("--out", default=None, help="also write the Markdown tables to this file")
+
+
+def main(args) -> int:
+    from . import io
+    from .scenario import list_scenarios
+
+    names = (
+        list_scenarios()
+        if args.scenarios == "all"
+        else [s.strip() for s in args.scenarios.split(",") if s.strip()]
+    )
+    rows, metrics = run_claims(names)
+    text = markdown(rows, {label: verdicts(metrics, label) for label, _ in PF_VARIANTS})
+    print(text)
+    if args.out:
+        io.atomic_write_text(args.out, text)
+    return 0
