@@ -114,6 +114,9 @@ class SQPController(Controller):
 
     def _reset(self) -> None:
         self._U = np.zeros((self.cfg.N, 2))
+        reset = getattr(self.qp, "reset", None)  # persistent backends forget their warm start
+        if reset is not None:
+            reset()
 
     # ---------------------------------------------------------------- model
     def _potential_hessian_psd(self, P, out=None) -> np.ndarray:

@@ -100,8 +100,18 @@ class OSQPBackend:
         self._inf = np.full(n, np.inf)
         self._minf = -self._inf
         self._bounded = False
+        self._setup_args = (P, A, opts)
+        self.reset()
+
+    def reset(self) -> None:
+        """A fresh solver: forget the warm start *and* the adapted ρ, so that a run started
+        after ``reset`` repeats bit for bit (called by the controller's reset)."""
+        import osqp
+
+        P, A, opts = self._setup_args
         self._solver = osqp.OSQP()
-        self._solver.setup(P, np.zeros(n), A, self._minf, self._inf, **opts)
+        self._solver.setup(P, np.zeros(self.n), A, self._minf, self._inf, **opts)
+        self._bounded = False
         self.last_info = None
         # The Python wrapper's update()/solve() cost ~10 µs per QP in bookkeeping (a namespace of
         # every info field, the derivative cache); the hot path calls the bound C solver object
