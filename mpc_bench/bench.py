@@ -43,8 +43,8 @@ def add_arguments(p) -> None:
     p.add_argument(
         "--scenarios",
         default=None,
-        help="comma-separated scenario names or TOML paths, or 'all' for every shipped one "
-        "(default: the paper's fig4_four_targets, fig5_singular_passes)",
+        help="comma-separated scenario names or TOML paths; 'all' (the default) for every "
+        "shipped one, 'paper' for fig4_four_targets and fig5_singular_passes",
     )
     p.add_argument(
         "--config",
@@ -160,10 +160,10 @@ def select_scenarios(spec: str | None) -> list[tuple[str, Any]]:
     from .scenario import DEFAULT_SCENARIOS, list_scenarios, load_scenario
 
     chosen = _split(spec)
-    if chosen is None:
-        chosen = list(DEFAULT_SCENARIOS)
-    elif chosen == ["all"]:
+    if chosen is None or chosen == ["all"]:
         chosen = list_scenarios()
+    elif chosen == ["paper"]:
+        chosen = list(DEFAULT_SCENARIOS)
     out, seen = [], set()
     for s in chosen:
         sc = load_scenario(s)

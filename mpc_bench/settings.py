@@ -125,11 +125,11 @@ _OTHER = [
     ),
     Setting(
         "hessian",
-        "gauss-newton",
+        "psd",
         "-",
-        "SQP Hessian of the potentials: gauss-newton | psd (eigen-clipped exact)",
+        "SQP Hessian of the potentials: psd (eigen-clipped exact) | gauss-newton",
         str,
-        choices=("gauss-newton", "psd"),
+        choices=("psd", "gauss-newton"),
         scope="sqp",
     ),
     # --- pf (SPEC §5.1)
