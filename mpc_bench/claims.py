@@ -141,13 +141,13 @@ def markdown(
     rows: Iterable[Mapping[str, Any]], verdict_sets: Mapping[str, Iterable[Mapping[str, Any]]]
 ) -> str:
     """The numbers, then one verdict table per PF variant, each after a one-line title."""
-    lines = ["### The paper's claims: pmp against pf, per scenario", ""]
+    lines = ["## The paper's claims: pmp against pf, per scenario", ""]
     lines.append("| " + " | ".join(h for _, h in COLUMNS) + " |")
     lines.append("|" + "---|" * len(COLUMNS))
     for r in rows:
         lines.append("| " + " | ".join(_fmt(r[k]) for k, _ in COLUMNS) + " |")
     for pf, vs in verdict_sets.items():
-        lines += ["", f"### Verdicts: pmp against {pf}", ""]
+        lines += ["", f"## Verdicts: pmp against {pf}", ""]
         lines.append("| scenario | claim | holds | evidence |")
         lines.append("|---|---|---|---|")
         for v in vs:

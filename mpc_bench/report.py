@@ -337,6 +337,10 @@ def report_markdown(cells, step_data, *, elapsed_s: float, interrupted: bool, fi
         )
     )
 
+    claims = _claims_section(done)
+    if claims:
+        parts.append(claims)
+
     bad = [c for c in cells if c.status in ("failed", "cancelled")]
     if bad:
         rows = [[c.scenario, _label(c), c.status, c.error.replace("|", "/")] for c in bad]
@@ -351,6 +355,22 @@ def report_markdown(cells, step_data, *, elapsed_s: float, interrupted: bool, fi
 
 
 # ----------------------------------------------------------------------------- figures
+def _claims_section(done) -> str:
+    """The paper's claims (pmp against pf, default config) when both ran: claims.py."""
+    from . import claims
+
+    metrics = {
+        (c.scenario, c.controller): c.record["metrics"]
+        for c in done
+        if c.config == "default" and c.controller in ("pmp", "pf")
+    }
+    scen = sorted({s for s, _ in metrics if (s, "pmp") in metrics and (s, "pf") in metrics})
+    if not scen:
+        return ""
+    rows = [claims.claims_row(s, c, metrics[(s, c)]) for s in scen for c in ("pmp", "pf")]
+    return claims.markdown(rows, {"pf": claims.verdicts(metrics, "pf")})
+
+
 def write_figures(out: Path, cells, step_data) -> list[Path]:
     """Step-time and gap distributions per controller; paths relative to ``out``."""
     import matplotlib

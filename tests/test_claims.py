@@ -66,5 +66,5 @@ def test_markdown_titles_one_line_before_each_table():
     lines = text.splitlines()
     for i, line in enumerate(lines):
         if line.startswith("| ") and (i == 0 or not lines[i - 1].startswith("|")):
-            assert lines[i - 2].startswith("### ") and lines[i - 1] == ""
+            assert lines[i - 2].startswith("## ") and lines[i - 1] == ""
     assert "| s | pmp | 1/1 |" in text
