@@ -27,9 +27,7 @@ def short_scenario(duration=1.0, setpoints=((0.0, 0.3, 1.2, 0.3),), initial=(0.3
             "description": "test scenario",
             "duration": duration,
             "initial": dict(zip(("rho", "phi", "theta"), initial, strict=True)),
-            "setpoints": [
-                {"t": t, "rho": r, "phi": p, "theta": th} for t, r, p, th in setpoints
-            ],
+            "setpoints": [{"t": t, "rho": r, "phi": p, "theta": th} for t, r, p, th in setpoints],
         },
         source="<test>",
     )

@@ -14,8 +14,13 @@ from mpc_bench.settings import resolve
 
 def _optimum(pr, x0, xd, U0):
     f = lambda u: (lambda J, g: (J, g.ravel()))(*pr.cost_grad(x0, xd, u.reshape(-1, 2)))  # noqa: E731
-    o = minimize(f, U0.ravel(), jac=True, method="L-BFGS-B",
-                 options={"maxiter": 5000, "ftol": 1e-16, "gtol": 1e-11})
+    o = minimize(
+        f,
+        U0.ravel(),
+        jac=True,
+        method="L-BFGS-B",
+        options={"maxiter": 5000, "ftol": 1e-16, "gtol": 1e-11},
+    )
     return o.fun
 
 
@@ -70,8 +75,9 @@ def test_divergence_detected_and_falls_back(robot):
 
 def test_original_potential_option(robot):
     s = build_controller("pmp", resolve({"iterations": 50}), robot).step(STATES[2], TARGETS[2])
-    o = build_controller("pmp", resolve({"iterations": 50, "potential": "original"}),
-                         robot).step(STATES[2], TARGETS[2])
+    o = build_controller("pmp", resolve({"iterations": 50, "potential": "original"}), robot).step(
+        STATES[2], TARGETS[2]
+    )
     assert not np.allclose(s.U, o.U)
     # the reported cost is the smoothed one for both
     c = build_controller("pmp", resolve(), robot)

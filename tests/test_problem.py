@@ -6,13 +6,14 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings as hsettings, strategies as st
+from conftest import STATES, TARGETS
+from hypothesis import given
+from hypothesis import settings as hsettings
+from hypothesis import strategies as st
 
 from mpc_bench.errors import ConfigError
 from mpc_bench.problem import Problem, ProblemConfig, desired_velocity, simulate
 from mpc_bench.settings import problem_config, resolve
-
-from conftest import STATES, TARGETS
 
 
 @pytest.fixture(scope="module")
@@ -45,8 +46,9 @@ def test_dynamics_matches_eq9():
 def test_condensed_prediction_equals_recursion(problems, i):
     pr = problems["smoothed"]
     U = np.random.default_rng(i).normal(size=(pr.cfg.N, 2)) * 10
-    np.testing.assert_allclose(pr.predict(STATES[i], U), simulate(STATES[i], U, pr.cfg.dt),
-                               atol=1e-13)
+    np.testing.assert_allclose(
+        pr.predict(STATES[i], U), simulate(STATES[i], U, pr.cfg.dt), atol=1e-13
+    )
 
 
 @pytest.mark.parametrize("kind", ["smoothed", "original"])
@@ -81,8 +83,12 @@ def test_potential_hessian_against_fd(problems):
             Hf[:, j] = (gp - gm) / (2 * h)
         np.testing.assert_allclose(H[n], Hf, rtol=1e-5, atol=1e-4 * max(1, np.abs(Hf).max()))
     # indefinite somewhere in the ring around a singular point (SOLVER_NOTES)
-    ring = np.array([[0.9039 + 0.3 * math.cos(a), math.pi / 4 + 0.09 * math.sin(a)]
-                     for a in np.linspace(0, 2 * math.pi, 16)])
+    ring = np.array(
+        [
+            [0.9039 + 0.3 * math.cos(a), math.pi / 4 + 0.09 * math.sin(a)]
+            for a in np.linspace(0, 2 * math.pi, 16)
+        ]
+    )
     eig = np.linalg.eigvalsh(pr.potential_hessian(ring))
     assert (eig.min(axis=1) < 0).any()
 
@@ -130,8 +136,12 @@ def test_desired_velocity_cases():
 
 
 @hsettings(max_examples=50, deadline=None)
-@given(phi=st.floats(-10, 10), theta=st.floats(-1.5, 1.5), pd=st.floats(-10, 10),
-       td=st.floats(-1.5, 1.5))
+@given(
+    phi=st.floats(-10, 10),
+    theta=st.floats(-1.5, 1.5),
+    pd=st.floats(-10, 10),
+    td=st.floats(-1.5, 1.5),
+)
 def test_desired_velocity_bounded(phi, theta, pd, td):
     cfg = ProblemConfig()
     v = desired_velocity([phi, theta, 0, 0], (pd, td), cfg)
