@@ -1,0 +1,889 @@
+"""Parameter sweeps (`mpc-bench tune`): K × N × iterations (or any setting) × scenarios.
+
+Owns the sweep: value lists on the command line (``0.01,0.065``, ``a:b:nN``, ``a:b:logN``), the
+Cartesian product of the swept settings × scenarios (one closed-loop run per cell, run through
+:mod:`mpc_bench.bench` locally or on a Dask cluster, written to ``<out>/runs/<cell>/``), the
+table ``tune.csv`` (one row per cell, one column per swept setting named as the setting), the
+K × N heatmaps, the Pareto front of p99 step time against the median optimality gap, and
+``summary.md`` (best cell per criterion, the divergence boundary in K, the cheapest cell with a
+median gap below 1e-3).  A *configuration* is one combination of the swept values; the summary
+and the "all scenarios" heatmap row judge a configuration by its worst scenario (largest gap,
+p99 time and steering rate, summed closed-loop cost; diverged if it diverged anywhere).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from .errors import ConfigError
+
+TUNE_GAP_EVERY = 10  #: default of --gap-every: J* on every 10th step keeps sweeps fast
+GOOD_GAP = 1e-3  #: "cheapest cell whose median relative gap is below this"
+PAPER = {"K": 0.065, "N": 16}  #: the paper's setting, marked in every heatmap
+#: timing columns: the only ones that may differ between two runs of the same sweep
+TIMING_COLUMNS = ("time_p50_s", "time_p99_s", "deadline_misses")
+METRIC_COLUMNS = (
+    "scenario",
+    "controller",
+    "status",
+    "diverged",
+    "diverged_steps",
+    "success",
+    "closed_loop_cost",
+    "gap_rel_median",
+    "gap_rel_p95",
+    "gap_rel_max",
+    "time_p50_s",
+    "time_p99_s",
+    "deadline_misses",
+    "steer_rate_peak_cmd",
+    "reach_time_mean_s",
+    "reach_times",
+    "setpoints_reached",
+    "setpoints",
+    "error",
+    "run",
+)
+#: the preset of `make tune` (measured: see README, "mpc-bench tune")
+PRESETS = {
+    "default": {
+        "axes": {"K": "0.0065:0.65:log9,0.065", "N": "4,8,16,32", "iterations": "5,10,20"},
+        "scenarios": "fig4_four_targets,fig5_singular_passes",
+        "gap_every": TUNE_GAP_EVERY,
+    }
+}
+
+
+def add_arguments(p) -> None:
+    vals = "VALUES"
+    spec = "comma list and/or ranges a:b:nN (N points) or a:b:logN (N log-spaced points)"
+    p.add_argument("--K", metavar=vals, default=None, help=f"PMP step widths: {spec}")
+    p.add_argument("--N", metavar=vals, default=None, help="horizons (integers), same forms")
+    p.add_argument(
+        "--iterations", metavar=vals, default=None, help="PMP iterations per step (integers)"
+    )
+    p.add_argument(
+        "--sweep",
+        dest="sweeps",
+        action="append",
+        default=[],
+        metavar="KEY=VALUES",
+        help="sweep any other setting the same way (repeatable), e.g. --sweep mu=100,200,400",
+    )
+    p.add_argument(
+        "--scenario",
+        dest="scenarios",
+        default=None,
+        help="comma-separated scenario names or TOML paths (default: the paper's "
+        "fig4_four_targets, fig5_singular_passes)",
+    )
+    p.add_argument("--controller", default="pmp", help="controller(s), comma-separated (pmp)")
+    p.add_argument(
+        "--set",
+        dest="sets",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="fixed override of a setting in every cell (repeatable)",
+    )
+    p.add_argument(
+        "--gap-every",
+        type=int,
+        default=None,
+        help=f"reference optimum on every k-th step, 0 = off (default {TUNE_GAP_EVERY})",
+    )
+    p.add_argument(
+        "--jobs", type=int, default=None, help="parallel local cells (default: every core)"
+    )
+    p.add_argument(
+        "--dask",
+        metavar="ADDRESS",
+        default=None,
+        help="run the cells on this Dask scheduler (e.g. tcp://host:8786; the workers must see "
+        "--out); needs pip install 'mpc_bench[dask]'",
+    )
+    p.add_argument("--out", default="results/tune", help="output folder (default results/tune)")
+    p.add_argument("--resume", action="store_true", help="skip cells whose run.json exists")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        default=None,
+        help="default: the sweep of `make tune` (K 0.0065..0.65 log9 + 0.065, N 4,8,16,32, "
+        "iterations 5,10,20, both paper scenarios); explicit options override its parts",
+    )
+
+
+# ----------------------------------------------------------------------------- value lists
+def _number(text: str, key: str, spec: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise ConfigError(
+            f"--{key} {spec!r}: {text!r} is not a number; use e.g. 0.01,0.1 or 0.01:1:log5"
+        ) from None
+    if not math.isfinite(v):
+        raise ConfigError(f"--{key} {spec!r}: {text!r} must be finite")
+    return v
+
+
+def _range(item: str, key: str, spec: str) -> list[float]:
+    import numpy as np
+
+    parts = item.split(":")
+    how = parts[2].strip().lower() if len(parts) == 3 else ""
+    log = how.startswith("log")
+    count = how[3:] if log else how[1:] if how.startswith("n") else ""
+    if len(parts) != 3 or not count.isdigit() or int(count) < 1:
+        raise ConfigError(
+            f"--{key} {spec!r}: range {item!r} must look like a:b:nN or a:b:logN, "
+            "e.g. 0.01:1:n5 or 0.01:10:log25"
+        )
+    a, b, n = _number(parts[0], key, spec), _number(parts[1], key, spec), int(count)
+    if log:
+        if a <= 0 or b <= 0:
+            raise ConfigError(f"--{key} {spec!r}: a log range needs a > 0 and b > 0")
+        vals = np.geomspace(a, b, n)
+    else:
+        vals = np.linspace(a, b, n)
+    # 6 significant digits: readable names and CSV cells, and exact ends (0.0065 stays 0.0065)
+    return [float(f"{v:.6g}") for v in vals]
+
+
+def parse_values(key: str, spec: str) -> list[Any]:
+    """Typed, validated, sorted values of setting ``key`` from a command-line list.
+
+    ``spec`` is a comma list whose items are values or ranges ``a:b:nN`` (N evenly spaced
+    points, ends included) and ``a:b:logN`` (N log-spaced points); integer settings round range
+    points to integers; duplicates go.  Anything invalid (unknown key, K <= 0, N < 1, a bad
+    range) raises :class:`ConfigError` with one line.
+    """
+    from .settings import SETTINGS, validate
+
+    if key not in SETTINGS:
+        validate({key: None})  # the settings module words the unknown-key error
+    s = SETTINGS[key]
+    items = [t.strip() for t in str(spec).split(",") if t.strip()]
+    if not items:
+        raise ConfigError(f"--{key}: empty value list; give e.g. {key}=1,2 or a:b:n3")
+    raw: list[Any] = []
+    for item in items:
+        if ":" in item:
+            if s.kind is str:
+                raise ConfigError(f"--{key} {spec!r}: {key} takes names, not a range")
+            pts = _range(item, key, spec)
+            raw += [round(v) for v in pts] if s.kind is int else pts
+        else:
+            raw.append(item)
+    out: list[Any] = []
+    for v in raw:
+        try:
+            typed = validate({key: v})[key]
+        except ConfigError as exc:
+            raise ConfigError(f"--{key} {spec!r}: {exc}") from None
+        if typed not in out:
+            out.append(typed)
+    return out if s.kind is str else sorted(out)
+
+
+def parse_sweep(item: str) -> tuple[str, str]:
+    key, sep, values = item.partition("=")
+    if not sep or not key.strip() or not values.strip():
+        raise ConfigError(f"--sweep {item!r} must look like KEY=VALUES, e.g. --sweep mu=100,200")
+    return key.strip(), values.strip()
+
+
+# ----------------------------------------------------------------------------- the sweep
+@dataclass
+class Sweep:
+    axes: dict[str, list[Any]]  #: swept setting -> values, in column order
+    cells: list  #: bench.Cell per (scenario, controller, combination)
+    values: dict[str, dict[str, Any]]  #: cell name -> its swept values
+    fixed: dict[str, Any]  #: --set overrides and gap_every, common to every cell
+    scenarios: list[str]
+    controllers: list[str]
+
+
+def _fmt_value(v: Any) -> str:
+    return repr(v) if isinstance(v, float) else str(v)
+
+
+def config_name(values: dict[str, Any]) -> str:
+    """``{"K": 0.065, "N": 16}`` -> ``"K0.065_N16"`` (the cell's folder suffix)."""
+    safe = lambda t: "".join(c if c.isalnum() or c in ".-+" else "-" for c in t)  # noqa: E731
+    return "_".join(f"{k}{safe(_fmt_value(v))}" for k, v in values.items())
+
+
+def build_sweep(args) -> Sweep:
+    from . import bench
+    from .run import run_settings
+    from .scenario import DEFAULT_SCENARIOS
+    from .settings import parse_assignments
+
+    preset = PRESETS[args.preset] if getattr(args, "preset", None) else {}
+    specs: dict[str, str] = {}
+    for key in ("K", "N", "iterations"):
+        spec = getattr(args, key, None) or preset.get("axes", {}).get(key)
+        if spec is not None:
+            specs[key] = spec
+    for item in args.sweeps:
+        key, spec = parse_sweep(item)
+        if key in specs and key not in preset.get("axes", {}):
+            raise ConfigError(f"{key} is swept twice; give its values once")
+        specs[key] = spec
+    if not specs:
+        raise ConfigError(
+            "nothing to sweep: give --K, --N, --iterations or --sweep KEY=VALUES, "
+            "or --preset default"
+        )
+    axes = {k: parse_values(k, v) for k, v in specs.items()}
+    fixed = parse_assignments(args.sets)
+    clash = sorted(set(fixed) & set(axes))
+    if clash:
+        raise ConfigError(f"{', '.join(clash)} is both swept and fixed by --set; drop one")
+    gap_every = args.gap_every if args.gap_every is not None else preset.get("gap_every")
+    fixed.update(
+        parse_assignments([f"gap_every={TUNE_GAP_EVERY if gap_every is None else gap_every}"])
+    )
+    controllers = bench.select_controllers(args.controller)
+    scenarios = bench.select_scenarios(
+        args.scenarios or preset.get("scenarios") or ",".join(DEFAULT_SCENARIOS)
+    )
+    cells, values = [], {}
+    for source, sc in scenarios:
+        for ctrl in controllers:
+            for combo in itertools.product(*axes.values()):
+                vals = dict(zip(axes, combo, strict=True))
+                overrides = {**fixed, **vals}
+                settings = run_settings(sc, overrides)
+                n_steps = max(1, round(sc.duration / settings["dt"]))
+                cell = bench.Cell(
+                    sc.name, source, ctrl, config_name(vals), overrides, settings, n_steps, vals
+                )
+                cells.append(cell)
+                values[cell.name] = vals
+    return Sweep(axes, cells, values, fixed, [sc.name for _, sc in scenarios], controllers)
+
+
+def finished_record(cell, runs_dir: Path) -> dict[str, Any] | None:
+    """The cell's run.json if it exists and was run with the same settings (trace.csv may be
+    gone: the committed sweep keeps only run.json)."""
+    from .io import to_jsonable
+
+    try:
+        rec = json.loads((runs_dir / cell.name / "run.json").read_text())
+    except (OSError, ValueError):
+        return None
+    same = (
+        rec.get("scenario") == cell.scenario
+        and rec.get("controller") == cell.controller
+        and rec.get("config_name") == cell.config
+        and rec.get("settings") == to_jsonable(cell.settings)
+    )
+    return rec if same else None
+
+
+# ----------------------------------------------------------------------------- execution
+def _dask_client(address: str):
+    try:
+        from dask.distributed import Client
+    except ImportError:
+        raise ConfigError(
+            "--dask needs the optional Dask extra: pip install 'mpc_bench[dask]'"
+        ) from None
+    try:
+        return Client(address, timeout="10s")
+    except Exception as exc:  # OSError, TimeoutError, ValueError from a bad address
+        msg = " ".join(str(exc).split()) or type(exc).__name__
+        raise ConfigError(
+            f"cannot connect to the Dask scheduler at {address!r} ({msg}); "
+            "start one with `dask scheduler` or check the address"
+        ) from None
+
+
+def run_dask(cells, runs_dir: Path, address: str, progress: bool) -> bool:
+    """Run the pending cells as :func:`bench.run_one` tasks on a Dask cluster; True if
+    interrupted.  The workers write the run folders themselves, so ``runs_dir`` must be on a
+    file system they share with this process."""
+    from . import bench
+
+    client = _dask_client(address)
+    pending = [c for c in cells if c.status == "pending"]
+    done = len(cells) - len(pending)
+    bar = bench._Progress(len(cells), progress)
+    interrupted = False
+    try:
+        from dask.distributed import as_completed
+
+        futures = {
+            client.submit(
+                bench.run_one,
+                c.source,
+                c.controller,
+                c.config,
+                c.overrides,
+                str(runs_dir.resolve()),
+                pure=False,
+                key=f"mpc-bench-tune-{c.name}-{time.time_ns()}",
+            ): c
+            for c in pending
+        }
+        left = len(futures)
+        bar.update(done, left, 0)
+        for fut in as_completed(futures):
+            c = futures[fut]
+            try:
+                res = fut.result()
+            except Exception as exc:  # a worker that died
+                res = {"status": "failed", "error": f"dask worker: {exc}", "elapsed_s": 0.0}
+            c.status, c.error, c.elapsed_s = res["status"], res["error"], res["elapsed_s"]
+            if c.status == "failed":
+                bar.failed += 1
+                bar.bar.write(f"cell {c.name} failed: {c.error}", file=sys.stderr)
+            done += 1
+            left -= 1
+            bar.update(done, left, 0)
+    except KeyboardInterrupt:
+        interrupted = True
+        client.cancel(list(futures))
+    finally:
+        bar.close()
+        client.close()
+    for c in cells:
+        if c.status == "pending":
+            c.status = "cancelled"
+    return interrupted
+
+
+# ----------------------------------------------------------------------------- the table
+def _num(m: dict[str, Any], key: str) -> float:
+    v = m.get(key)
+    return math.nan if v is None else float(v)
+
+
+def cell_row(sweep: Sweep, cell, record: dict[str, Any] | None) -> dict[str, Any]:
+    row: dict[str, Any] = dict(sweep.values[cell.name])
+    row.update(scenario=cell.scenario, controller=cell.controller, run=cell.name)
+    if record is None:
+        row.update({k: math.nan for k in METRIC_COLUMNS if k not in row})
+        row.update(status=cell.status if cell.status != "pending" else "failed")
+        row.update(diverged="", success="", reach_times="", error=cell.error)
+        return row
+    m = record["metrics"]
+    rts = m.get("reach_times_s") or []
+    reached = [t for t in rts if t is not None]
+    diverged_steps = int(m.get("diverged_steps") or 0)
+    row.update(
+        status="ok",
+        diverged=bool(diverged_steps > 0 or not m.get("finite", True)),
+        diverged_steps=diverged_steps,
+        success=bool(m.get("success")),
+        closed_loop_cost=_num(m, "closed_loop_cost"),
+        gap_rel_median=_num(m, "gap_rel_median") if m.get("gap_defined") else math.nan,
+        gap_rel_p95=_num(m, "gap_rel_p95") if m.get("gap_defined") else math.nan,
+        gap_rel_max=_num(m, "gap_rel_max") if m.get("gap_defined") else math.nan,
+        time_p50_s=_num(m, "time_p50_s"),
+        time_p99_s=_num(m, "time_p99_s"),
+        deadline_misses=int(m.get("deadline_misses") or 0),
+        steer_rate_peak_cmd=_num(m, "steer_rate_peak_cmd"),
+        reach_time_mean_s=sum(reached) / len(reached) if reached else math.nan,
+        reach_times=";".join("-" if t is None else f"{t:.3f}" for t in rts),
+        setpoints_reached=len(reached),
+        setpoints=len(rts),
+        error="",
+    )
+    return row
+
+
+def table_header(sweep: Sweep) -> list[str]:
+    return [*sweep.axes, *METRIC_COLUMNS]
+
+
+def write_table(path: Path, header: list[str], rows: list[dict[str, Any]]) -> Path:
+    from .io import atomic_write_csv
+
+    return atomic_write_csv(path, header, ([r[h] for h in header] for r in rows))
+
+
+# ----------------------------------------------------------------------------- aggregation
+def _worst(vals: list[float]) -> float:
+    return math.nan if any(math.isnan(v) for v in vals) else max(vals)
+
+
+def configurations(sweep: Sweep, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per (controller, combination of swept values), judged by its worst scenario."""
+    groups: dict[tuple, list[dict[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault((r["controller"], *(r[k] for k in sweep.axes)), []).append(r)
+    out = []
+    for key, rs in groups.items():
+        ok = all(r["status"] == "ok" for r in rs)
+        agg = dict(zip(["controller", *sweep.axes], key, strict=True))
+        agg.update(
+            scenario="all (worst)",
+            status="ok" if ok else "failed",
+            diverged=any(r["diverged"] is True for r in rs),
+            diverged_steps=sum(
+                0 if math.isnan(float(r["diverged_steps"])) else int(r["diverged_steps"])
+                for r in rs
+            ),
+            success=all(r["success"] is True for r in rs),
+            closed_loop_cost=sum(float(r["closed_loop_cost"]) for r in rs),
+            gap_rel_median=_worst([float(r["gap_rel_median"]) for r in rs]),
+            time_p99_s=_worst([float(r["time_p99_s"]) for r in rs]),
+            steer_rate_peak_cmd=_worst([float(r["steer_rate_peak_cmd"]) for r in rs]),
+        )
+        out.append(agg)
+    return out
+
+
+def pareto_front(configs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Non-diverged configurations not dominated in (gap median, p99 time), by gap."""
+    pts = [
+        c
+        for c in configs
+        if c["status"] == "ok"
+        and not c["diverged"]
+        and math.isfinite(c["gap_rel_median"])
+        and math.isfinite(c["time_p99_s"])
+    ]
+
+    def dominated(p):
+        t, g = p["time_p99_s"], p["gap_rel_median"]
+        return any(
+            q["time_p99_s"] <= t
+            and q["gap_rel_median"] <= g
+            and (q["time_p99_s"] < t or q["gap_rel_median"] < g)
+            for q in pts
+        )
+
+    return sorted((p for p in pts if not dominated(p)), key=lambda c: c["time_p99_s"])
+
+
+def divergence_boundary(sweep: Sweep, configs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per controller, N and every other swept value: the smallest K that diverged (on any
+    scenario) and the largest K that did not."""
+    if "K" not in sweep.axes:
+        return []
+    others = [k for k in sweep.axes if k != "K"]
+    groups: dict[tuple, list[dict[str, Any]]] = {}
+    for c in configs:
+        if c["status"] == "ok":
+            groups.setdefault((c["controller"], *(c[k] for k in others)), []).append(c)
+    out = []
+    for key, cs in groups.items():
+        div = [c["K"] for c in cs if c["diverged"]]
+        stable = [c["K"] for c in cs if not c["diverged"]]
+        row = dict(zip(["controller", *others], key, strict=True))
+        lo, hi = (min(div) if div else None), (max(stable) if stable else None)
+        row.update(smallest_diverged_K=lo, largest_stable_K=hi)
+        row["monotone"] = lo is None or hi is None or hi < lo
+        out.append(row)
+    order = lambda r: tuple(r[k] for k in ["controller", *others])  # noqa: E731
+    return sorted(out, key=order)
+
+
+# ----------------------------------------------------------------------------- figures
+HEATMAPS = (
+    # metric, file stem, colour-bar label, log scale, value format
+    ("gap_rel_median", "heatmap_gap_rel_median", "median relative gap (J - J*)/|J*|", True),
+    ("time_p99_s", "heatmap_time_p99", "p99 step time [ms]", True),
+    (
+        "steer_rate_peak_cmd",
+        "heatmap_steer_rate_peak",
+        "peak commanded steering rate [rad/s]",
+        False,
+    ),
+    ("closed_loop_cost", "heatmap_closed_loop_cost", "closed-loop cost", True),
+    ("diverged_steps", "heatmap_diverged", "diverged steps", False),
+)
+GAP_FLOOR = 1e-12  #: gaps at or below this (machine precision, or a lost reference) are drawn here
+
+
+def _plot_value(metric: str, v: float) -> float:
+    if metric == "time_p99_s":
+        return v * 1e3
+    if metric == "gap_rel_median" and math.isfinite(v):
+        return max(v, GAP_FLOOR)
+    return v
+
+
+def _nearest(values: list, target: float, log: bool) -> int:
+    f = (lambda v: math.log(v)) if log else (lambda v: v)
+    return min(range(len(values)), key=lambda i: abs(f(values[i]) - f(target)))
+
+
+def _layout(sweep: Sweep):
+    """Heatmap axes: K values across, N values up, the panel columns (every combination of
+    the other swept values) and the panel rows ((scenario, controller), plus the worst-scenario
+    row when there is more than one scenario)."""
+    Ks = sweep.axes.get("K") or [None]
+    Ns = sweep.axes.get("N") or [None]
+    col_keys = [k for k in sweep.axes if k not in ("K", "N")]
+    cols = list(itertools.product(*(sweep.axes[k] for k in col_keys))) or [()]
+    panel_rows = [(s, c) for s in sweep.scenarios for c in sweep.controllers]
+    if len(sweep.scenarios) > 1:
+        panel_rows += [("all (worst)", c) for c in sweep.controllers]
+    return Ks, Ns, col_keys, cols, panel_rows
+
+
+def heatmap_cells(sweep: Sweep, rows, configs, metric: str) -> dict[tuple, tuple]:
+    """(scenario, controller, column values) -> (values [N × K], diverged mask [N × K]);
+    NaN where a cell failed or the metric is undefined."""
+    import numpy as np
+
+    Ks, Ns, col_keys, cols, panel_rows = _layout(sweep)
+    index = {}
+    for r in [*rows, *(configs if len(sweep.scenarios) > 1 else [])]:
+        key = (r["scenario"], r["controller"], *(r[k] for k in col_keys))
+        index[(key, r.get("K"), r.get("N"))] = r
+    grids = {}
+    for sc, ctrl in panel_rows:
+        for col in cols:
+            g = np.full((len(Ns), len(Ks)), np.nan)
+            x = np.zeros_like(g, dtype=bool)
+            for i, n in enumerate(Ns):
+                for j, k in enumerate(Ks):
+                    r = index.get(((sc, ctrl, *col), k, n))
+                    if r is None or r["status"] != "ok":
+                        continue
+                    g[i, j] = _plot_value(metric, float(r[metric]))
+                    x[i, j] = r["diverged"] is True
+            grids[(sc, ctrl, col)] = (g, x)
+    return grids
+
+
+def plot_heatmaps(sweep: Sweep, rows, configs, fig_dir: Path) -> list[Path]:
+    """One PNG per metric: K across, N up; a panel per (scenario row) × (iterations and any
+    other swept value column); the last row judges each configuration by its worst scenario.
+    Diverged cells carry an X; the paper's (K = 0.065, N = 16) has a red frame (the nearest
+    grid cell, in log K and log N, when 0.065 or 16 is not on the grid)."""
+    import numpy as np
+    from matplotlib.colors import LogNorm, Normalize
+
+    from .plots import new_figure, save_figure
+
+    Ks, Ns, col_keys, cols, panels_rows = _layout(sweep)
+    pk = _nearest(Ks, PAPER["K"], True) if Ks[0] is not None else None
+    pn = _nearest(Ns, PAPER["N"], True) if Ns[0] is not None else None
+    paths = []
+    for metric, stem, label, log in HEATMAPS:
+        grids = heatmap_cells(sweep, rows, configs, metric)
+        # the colour range comes from the cells that did not diverge (a diverged cell's cost
+        # can overflow to 1e300 and would flatten the scale); diverged cells saturate
+        stable = [g[np.isfinite(g) & ~x] for g, x in grids.values()]
+        finite = np.concatenate(stable or [[]])
+        if not finite.size:
+            finite = np.concatenate([g[np.isfinite(g)] for g, _ in grids.values()] or [[]])
+        finite = finite[np.abs(finite) < 1e100]
+        if log:
+            pos = finite[finite > 0]
+            lo, hi = (pos.min(), pos.max()) if pos.size else (1e-3, 1.0)
+            norm = LogNorm(vmin=lo, vmax=hi if hi > lo else lo * 10)
+        else:
+            lo, hi = (finite.min(), finite.max()) if finite.size else (0.0, 1.0)
+            norm = Normalize(vmin=lo, vmax=hi if hi > lo else lo + 1)
+        nr, nc = len(panels_rows), len(cols)
+        fig = new_figure(
+            figsize=(max(5.0, 0.6 * len(Ks) * nc + 2.5), 0.45 * len(Ns) * nr + 1.8 * nr + 1.0)
+        )
+        axes = np.atleast_2d(fig.subplots(nr, nc, squeeze=False, sharex=True, sharey=True))
+        mesh = None
+        cmap = "viridis" if metric != "diverged_steps" else "Reds"
+        for a, (sc, ctrl) in enumerate(panels_rows):
+            for b, col in enumerate(cols):
+                ax = axes[a, b]
+                g, x = grids[(sc, ctrl, col)]
+                shown = np.where(np.isfinite(g) & (g > 0 if log else True), g, np.nan)
+                mesh = ax.pcolormesh(
+                    np.arange(len(Ks) + 1) - 0.5, np.arange(len(Ns) + 1) - 0.5, shown,
+                    cmap=cmap, norm=norm, edgecolors="white", linewidth=0.5,
+                )  # fmt: skip
+                ax.set_facecolor("0.85")  # failed / undefined cells
+                for i, j in zip(*np.nonzero(np.isfinite(g)), strict=True):
+                    v = g[i, j]
+                    dark = (norm(v) if not log or v > 0 else 0.0) < 0.55
+                    dark = not dark if cmap == "Reds" else dark
+                    floored = metric == "gap_rel_median" and v <= GAP_FLOOR
+                    ax.text(
+                        j, i, "≤1e-12" if floored else _short(v), ha="center", va="center",
+                        fontsize=5.5,
+                        color="white" if dark else "black", zorder=4,
+                    )  # fmt: skip
+                for i, j in zip(*np.nonzero(x), strict=True):
+                    ax.plot([j - 0.4, j + 0.4], [i - 0.4, i + 0.4], color="k", lw=0.8)
+                    ax.plot([j - 0.4, j + 0.4], [i + 0.4, i - 0.4], color="k", lw=0.8)
+                if pk is not None and pn is not None:
+                    ax.add_patch(_frame(pk, pn))
+                colname = ", ".join(
+                    f"{k}={_fmt_value(v)}" for k, v in zip(col_keys, col, strict=True)
+                )
+                title = sc if len(sweep.controllers) == 1 else f"{sc} × {ctrl}"
+                ax.set_title(f"{title}\n{colname}" if colname else title, fontsize=8)
+                ax.set_xticks(range(len(Ks)), [f"{k:.3g}" if k is not None else "-" for k in Ks],
+                              rotation=60, fontsize=7)  # fmt: skip
+                ax.set_yticks(range(len(Ns)), [str(n) for n in Ns], fontsize=7)
+                if a == nr - 1:
+                    ax.set_xlabel("K (step width)")
+                if b == 0:
+                    ax.set_ylabel("N (horizon)")
+        fig.colorbar(mesh, ax=axes, label=label, shrink=0.8)
+        fig.suptitle(
+            f"{label} over K × N\nX diverged · red frame: paper K 0.065, N 16 · grey: failed",
+            fontsize=9,
+        )
+        paths.append(save_figure(fig, fig_dir / f"{stem}.png"))
+    return paths
+
+
+def _short(v: float) -> str:
+    """Cell annotation: 2 significant digits, compact exponents."""
+    if v == 0:
+        return "0"
+    t = f"{v:.2g}"
+    return t.replace("e-0", "e-").replace("e+0", "e")
+
+
+def _frame(j: int, i: int):
+    from matplotlib.patches import Rectangle
+
+    return Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, edgecolor="red", lw=2.0, zorder=5)
+
+
+def plot_pareto(sweep: Sweep, configs, front, fig_dir: Path) -> Path:
+    from .plots import new_figure, save_figure
+
+    fig = new_figure(figsize=(7.5, 5.0))
+    ax = fig.subplots()
+    ok = [c for c in configs if c["status"] == "ok" and math.isfinite(c["gap_rel_median"])]
+    its = sweep.axes.get("iterations", [None])
+    markers = "os^Dv<>ph*"
+    Ns = sweep.axes.get("N", [None])
+    for a, it in enumerate(its):
+        for b, n in enumerate(Ns):
+            pts = [c for c in ok if c.get("iterations") == it and c.get("N") == n]
+            if not pts:
+                continue
+            lab = ", ".join(f"{k}={v}" for k, v in (("iterations", it), ("N", n)) if v is not None)
+            ax.scatter(
+                [max(c["gap_rel_median"], GAP_FLOOR) for c in pts],
+                [c["time_p99_s"] * 1e3 for c in pts],
+                marker=markers[b % len(markers)], color=f"C{a}", s=22, alpha=0.8,
+                label=lab or None,
+            )  # fmt: skip
+    div = [c for c in ok if c["diverged"]]
+    if div:
+        ax.scatter(
+            [max(c["gap_rel_median"], GAP_FLOOR) for c in div],
+            [c["time_p99_s"] * 1e3 for c in div],
+            marker="x", color="k", s=30, label="diverged (not on the front)",
+        )  # fmt: skip
+    if front:
+        ax.step(
+            [max(c["gap_rel_median"], GAP_FLOOR) for c in front],
+            [c["time_p99_s"] * 1e3 for c in front],
+            where="post", color="k", lw=1.2, label="Pareto front",
+        )  # fmt: skip
+    paper = [c for c in ok if c.get("K") == PAPER["K"] and c.get("N") == PAPER["N"]]
+    for c in paper:
+        ax.scatter([max(c["gap_rel_median"], GAP_FLOOR)], [c["time_p99_s"] * 1e3],
+                   marker="*", s=120, facecolor="none", edgecolor="red", zorder=5)  # fmt: skip
+    if paper:
+        ax.scatter([], [], marker="*", s=120, facecolor="none", edgecolor="red",
+                   label="paper K = 0.065, N = 16")  # fmt: skip
+    ax.axvline(GOOD_GAP, color="0.5", ls=":", lw=1)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("median relative gap, worst scenario")
+    ax.set_ylabel("p99 step time [ms], worst scenario")
+    ax.set_title("Pareto front: p99 step time against median optimality gap", fontsize=10)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=6, ncol=2, loc="best")
+    return save_figure(fig, fig_dir / "pareto_time_p99_vs_gap.png")
+
+
+# ----------------------------------------------------------------------------- summary
+def _g(v: Any, fmt: str = ".3g") -> str:
+    if v is None or v == "":
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return "-" if math.isnan(v) else format(v, fmt)
+    return str(v)
+
+
+def _values_text(vs: list) -> str:
+    return ", ".join(_fmt_value(v) for v in vs)
+
+
+def _table(header: list[str], rows: list[list[Any]]) -> list[str]:
+    out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    out += ["| " + " | ".join(_g(v) for v in r) + " |" for r in rows]
+    return out
+
+
+def _section(title: str, body: list[str]) -> list[str]:
+    return [f"## {title}", "", *body, ""]
+
+
+def summary_text(sweep: Sweep, rows, configs, front, boundary, elapsed_s, jobs_text) -> str:
+    axes = list(sweep.axes)
+    lines = [
+        "# mpc-bench tune",
+        "",
+        "Swept: " + "; ".join(f"{k} = {_values_text(vs)}" for k, vs in sweep.axes.items()) + ".",
+        f"Scenarios: {', '.join(sweep.scenarios)}; controller(s): {', '.join(sweep.controllers)}; "
+        f"fixed: {', '.join(f'{k}={_fmt_value(v)}' for k, v in sweep.fixed.items())}.",
+        f"{len(rows)} cells ({sum(r['status'] == 'ok' for r in rows)} ok) in {elapsed_s:.0f} s, "
+        f"{jobs_text}.",
+        "A configuration is judged by its worst scenario: largest median gap, p99 step time and "
+        "peak steering rate, summed closed-loop cost, diverged if it diverged on any scenario. "
+        "Timings depend on the machine and load; gaps and costs do not.",
+        "",
+    ]
+    ok = [c for c in configs if c["status"] == "ok" and not c["diverged"]]
+    cols = ["criterion", "controller", *axes, "gap median", "p99 [ms]", "peak steer [rad/s]",
+            "closed-loop cost", "success"]  # fmt: skip
+
+    def crow(name, c):
+        if c is None:
+            return [name, "none", *["-"] * (len(cols) - 2)]
+        return [
+            name, c["controller"], *(c[k] for k in axes), c["gap_rel_median"],
+            c["time_p99_s"] * 1e3, c["steer_rate_peak_cmd"], c["closed_loop_cost"], c["success"],
+        ]  # fmt: skip
+
+    def best(key):
+        cs = [c for c in ok if math.isfinite(c[key])]
+        return min(cs, key=lambda c: c[key]) if cs else None
+
+    good = [c for c in ok if math.isfinite(c["gap_rel_median"]) and c["gap_rel_median"] < GOOD_GAP]
+    cheapest = min(good, key=lambda c: c["time_p99_s"]) if good else None
+    best_rows = [
+        crow("lowest gap median", best("gap_rel_median")),
+        crow("lowest p99 time", best("time_p99_s")),
+        crow("lowest peak steering rate", best("steer_rate_peak_cmd")),
+        crow("lowest closed-loop cost", best("closed_loop_cost")),
+        crow(f"cheapest with gap median < {GOOD_GAP:g}", cheapest),
+    ]
+    lines += _section("Best configuration per criterion (non-diverged)", _table(cols, best_rows))
+    if cheapest is not None:
+        lines += [
+            f"Cheapest configuration with a median gap below {GOOD_GAP:g}: "
+            + ", ".join(f"{k} = {_fmt_value(cheapest[k])}" for k in axes)
+            + f" (p99 {cheapest['time_p99_s'] * 1e3:.3f} ms, gap median "
+            f"{cheapest['gap_rel_median']:.3g}).",
+            "",
+        ]
+    else:
+        lines += [f"No non-diverged configuration has a median gap below {GOOD_GAP:g}.", ""]
+    if boundary:
+        others = [k for k in axes if k != "K"]
+        bcols = ["controller", *others, "smallest K diverged", "largest K not diverged", "note"]
+        brows = [
+            [b["controller"], *(b[k] for k in others), b["smallest_diverged_K"],
+             b["largest_stable_K"], "" if b["monotone"] else "not monotone in K"]
+            for b in boundary
+        ]  # fmt: skip
+        lines += _section("Divergence boundary in K (any scenario)", _table(bcols, brows))
+    fcols = ["controller", *axes, "gap median", "p99 [ms]", "peak steer [rad/s]", "cost"]
+    frows = [
+        [c["controller"], *(c[k] for k in axes), c["gap_rel_median"], c["time_p99_s"] * 1e3,
+         c["steer_rate_peak_cmd"], c["closed_loop_cost"]]
+        for c in front
+    ]  # fmt: skip
+    lines += _section("Pareto front: p99 step time against median gap", _table(fcols, frows))
+    failed = [r for r in rows if r["status"] != "ok"]
+    if failed:
+        lines += _section(
+            "Failed cells",
+            _table(
+                ["run", "status", "error"], [[r["run"], r["status"], r["error"]] for r in failed]
+            ),
+        )
+    lines += [
+        "Figures: `figures/heatmap_*.png` (K across, N up; a panel row per scenario plus the "
+        "worst-scenario row, a column per iterations value; X = diverged, red frame = paper "
+        "K = 0.065, N = 16) and `figures/pareto_time_p99_vs_gap.png`.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- command
+def write_outputs(sweep: Sweep, out: Path, runs_dir: Path, elapsed_s: float, jobs_text: str):
+    from .io import atomic_write_text
+
+    rows = [cell_row(sweep, c, finished_record(c, runs_dir)) for c in sweep.cells]
+    header = table_header(sweep)
+    paths = [write_table(out / "tune.csv", header, rows)]
+    configs = configurations(sweep, rows)
+    front = pareto_front(configs)
+    boundary = divergence_boundary(sweep, configs)
+    fig_dir = out / "figures"
+    paths += plot_heatmaps(sweep, rows, configs, fig_dir)
+    paths.append(plot_pareto(sweep, configs, front, fig_dir))
+    text = summary_text(sweep, rows, configs, front, boundary, elapsed_s, jobs_text)
+    paths.append(atomic_write_text(out / "summary.md", text))
+    return rows, paths
+
+
+def main(args) -> int:
+    from . import bench
+
+    sweep = build_sweep(args)
+    out = Path(args.out)
+    runs_dir = out / bench.RUNS_DIR
+    if args.dask is not None:
+        _dask_client_check()
+    if args.resume:
+        for c in sweep.cells:
+            if finished_record(c, runs_dir) is not None:
+                c.status = "resumed"
+    n_todo = sum(c.status == "pending" for c in sweep.cells)
+    if args.dask is not None:
+        jobs_text = f"Dask scheduler {args.dask}"
+    else:
+        jobs = bench._jobs(args.jobs, max(1, n_todo))
+        jobs_text = f"{jobs} local job(s)"
+    print(
+        f"tune: {len(sweep.cells)} cells ({n_todo} to run, {len(sweep.cells) - n_todo} resumed), "
+        f"{jobs_text}, out {out}",
+        file=sys.stderr,
+    )
+    progress = not args.no_progress and sys.stderr.isatty()
+    t0 = time.perf_counter()
+    if args.dask is not None:
+        interrupted = run_dask(sweep.cells, runs_dir, args.dask, progress)
+    else:
+        interrupted = bench.run_matrix(sweep.cells, runs_dir, jobs, progress)
+    elapsed = time.perf_counter() - t0
+    rows, paths = write_outputs(sweep, out, runs_dir, elapsed, jobs_text)
+    n_fail = sum(r["status"] != "ok" for r in rows)
+    print(
+        f"tune: {len(rows) - n_fail} cells finished, {n_fail} failed or cancelled in "
+        f"{elapsed:.1f} s; wrote {out / 'tune.csv'}, {out / 'summary.md'} and "
+        f"{len(paths) - 2} figures"
+    )
+    if interrupted:
+        print("mpc-bench: interrupted; finished results are kept", file=sys.stderr)
+        return 130
+    return 0
+
+
+def _dask_client_check() -> None:
+    """Fail before any work when Dask is not installed (one line naming the extra)."""
+    try:
+        import dask.distributed  # noqa: F401
+    except ImportError:
+        raise ConfigError(
+            "--dask needs the optional Dask extra: pip install 'mpc_bench[dask]'"
+        ) from None

@@ -1,0 +1,236 @@
+"""`mpc-bench tune`: value lists, the table, outputs, divergence marks, resume, CLI errors, Dask."""
+
+from __future__ import annotations
+
+import builtins
+import csv
+import math
+
+import pytest
+
+from mpc_bench import bench, tune
+from mpc_bench.cli import build_parser, main
+from mpc_bench.errors import ConfigError
+
+SCENARIO = """# A 1-second scenario for tune tests.
+description = "test: one target, one second"
+robot = "cob3"
+duration = 1.0
+x_max = 3.141592653589793
+
+[initial]
+rho = 0.3
+phi = 0.0
+theta = 0.0
+
+[[setpoints]]
+t = 0.0
+rho = 0.3
+phi = 0.4
+theta = 0.3
+"""
+
+
+@pytest.fixture()
+def scenario(tmp_path):
+    path = tmp_path / "tiny.toml"
+    path.write_text(SCENARIO)
+    return str(path)
+
+
+def _argv(scenario, out, *extra):
+    return ["tune", "--scenario", scenario, "--out", str(out), "--no-progress", *extra]
+
+
+def _rows(out):
+    with (out / "tune.csv").open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+# ----------------------------------------------------------------------------- value lists
+def test_comma_list_is_typed_sorted_and_deduplicated():
+    assert tune.parse_values("K", "0.1,0.01,0.065,0.1") == [0.01, 0.065, 0.1]
+    assert tune.parse_values("N", "16,4,8") == [4, 8, 16]
+    assert all(isinstance(v, int) for v in tune.parse_values("iterations", "5,10.0"))
+    assert tune.parse_values("potential", "original,smoothed") == ["original", "smoothed"]
+
+
+def test_linear_and_log_ranges():
+    assert tune.parse_values("K", "0.1:0.5:n5") == pytest.approx([0.1, 0.2, 0.3, 0.4, 0.5])
+    log = tune.parse_values("K", "0.01:10:log4")
+    assert log == pytest.approx([0.01, 0.1, 1.0, 10.0])
+    assert len(tune.parse_values("K", "0.01:10:log25")) == 25
+    # the preset's range has 0.065 as its geometric midpoint: the paper value is on the grid
+    assert 0.065 in tune.parse_values("K", "0.0065:0.65:log9,0.065")
+    assert tune.parse_values("K", "0.0065:0.65:log9")[0] == 0.0065
+
+
+def test_int_ranges_round_and_deduplicate():
+    assert tune.parse_values("N", "4:32:log4") == [4, 8, 16, 32]
+    assert tune.parse_values("N", "1:3:n5") == [1, 2, 3]
+
+
+@pytest.mark.parametrize(
+    ("key", "spec", "needle"),
+    [
+        ("K", "0,0.1", "must be > 0"),
+        ("K", "-1:1:n3", "must be > 0"),
+        ("K", "0:1:log3", "log range"),
+        ("N", "0,4", "must be >= 1"),
+        ("N", "4.5", "integer"),
+        ("K", "abc", "must be a number"),
+        ("K", "abc:1:n2", "not a number"),
+        ("K", "0.1:1", "a:b:nN"),
+        ("K", "0.1:1:x3", "a:b:nN"),
+        ("K", "0.1:1:n0", "a:b:nN"),
+        ("K", ",", "empty"),
+        ("K", "nan", "finite"),
+        ("potential", "a:b:n2", "names"),
+        ("potential", "wiggly", "not one of"),
+        ("nonsense", "1,2", "unknown setting"),
+    ],
+)
+def test_bad_value_lists_are_one_line_config_errors(key, spec, needle):
+    with pytest.raises(ConfigError) as exc:
+        tune.parse_values(key, spec)
+    assert needle in str(exc.value) and "\n" not in str(exc.value)
+
+
+# ----------------------------------------------------------------------------- the table
+def test_one_column_per_swept_setting_named_as_the_setting(scenario, tmp_path):
+    args = build_parser().parse_args(
+        _argv(scenario, tmp_path, "--K", "0.05,0.1", "--sweep", "mu=100,200", "--set", "r=0.1")
+    )
+    sweep = tune.build_sweep(args)
+    header = tune.table_header(sweep)
+    assert header[:2] == ["K", "mu"]
+    assert header[2:5] == ["scenario", "controller", "status"]
+    assert {"gap_rel_median", "time_p99_s", "steer_rate_peak_cmd", "reach_times"} <= set(header)
+    assert len(sweep.cells) == 4
+    names = {c.name for c in sweep.cells}
+    assert "tiny__pmp__K0.05_mu100.0" in names
+    c = sweep.cells[0]
+    assert c.settings["r"] == 0.1 and c.settings["gap_every"] == tune.TUNE_GAP_EVERY
+
+
+def test_preset_default_is_the_documented_grid():
+    args = build_parser().parse_args(["tune", "--preset", "default", "--N", "16"])
+    sweep = tune.build_sweep(args)
+    assert sweep.axes["N"] == [16]  # an explicit option overrides its part of the preset
+    assert 0.065 in sweep.axes["K"] and min(sweep.axes["K"]) <= 0.0065
+    assert max(sweep.axes["K"]) >= 0.65 and sweep.axes["iterations"] == [5, 10, 20]
+    assert sweep.scenarios == ["fig4_four_targets", "fig5_singular_passes"]
+    assert sweep.fixed["gap_every"] == 10
+
+
+@pytest.mark.slow
+def test_tiny_local_sweep_outputs_diverged_marks_and_resume(scenario, tmp_path, monkeypatch):
+    out = tmp_path / "out"
+    argv = _argv(scenario, out, "--K", "0.065,50", "--N", "4,8", "--iterations", "5")
+    assert main([*argv, "--jobs", "1"]) == 0
+    rows = _rows(out)
+    assert len(rows) == 4 and list(rows[0])[:3] == ["K", "N", "iterations"]
+    assert all(r["status"] == "ok" for r in rows)
+    by_k = {}
+    for r in rows:
+        by_k.setdefault(float(r["K"]), set()).add(r["diverged"])
+        float(r["gap_rel_median"]), float(r["time_p99_s"]), float(r["closed_loop_cost"])
+    assert by_k == {0.065: {"False"}, 50.0: {"True"}}  # K = 50 makes pmp diverge
+    for stem in [h[1] for h in tune.HEATMAPS] + ["pareto_time_p99_vs_gap"]:
+        png = out / "figures" / f"{stem}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    text = (out / "summary.md").read_text()
+    assert "## Divergence boundary in K" in text and "lowest gap median" in text
+    assert "| pmp | 4 | 5 | 50 | 0.065 |" in text
+    assert "Cheapest configuration with a median gap below 0.001: K = 0.065" in text
+
+    # the heatmaps mark exactly the diverged cells
+    sweep = tune.build_sweep(build_parser().parse_args([*argv, "--jobs", "1"]))
+    table = [tune.cell_row(sweep, c, tune.finished_record(c, out / "runs")) for c in sweep.cells]
+    grids = tune.heatmap_cells(sweep, table, tune.configurations(sweep, table), "gap_rel_median")
+    g, x = grids[("tiny", "pmp", (5,))]
+    assert x.tolist() == [[False, True], [False, True]]  # rows N = 4, 8; columns K = 0.065, 50
+    assert (g > 0).all()
+
+    # resume: nothing runs again, even where trace.csv was dropped (only run.json is kept)
+    (out / "runs" / "tiny__pmp__K0.065_N4_iterations5" / "trace.csv").unlink()
+
+    def boom(*a, **k):
+        raise AssertionError("a finished cell ran again")
+
+    monkeypatch.setattr(bench, "run_one", boom)
+    assert main([*argv, "--jobs", "1", "--resume"]) == 0
+    assert [{k: v for k, v in r.items() if k not in tune.TIMING_COLUMNS} for r in _rows(out)] == [
+        {k: v for k, v in r.items() if k not in tune.TIMING_COLUMNS} for r in rows
+    ]
+
+
+def test_failed_cell_is_recorded_and_the_sweep_goes_on(scenario, tmp_path, monkeypatch):
+    calls = []
+
+    def fake(source, controller, config, overrides, runs_dir):
+        calls.append(config)
+        return {"status": "failed", "error": "SolverError: nope", "elapsed_s": 0.0}
+
+    monkeypatch.setattr(bench, "run_one", fake)
+    out = tmp_path / "out"
+    assert main(_argv(scenario, out, "--K", "0.05,0.1", "--jobs", "1")) == 0
+    rows = _rows(out)
+    assert len(calls) == 2 and [r["status"] for r in rows] == ["failed", "failed"]
+    assert rows[0]["error"] == "SolverError: nope"
+    assert "## Failed cells" in (out / "summary.md").read_text()
+
+
+# ----------------------------------------------------------------------------- CLI errors
+@pytest.mark.parametrize(
+    ("extra", "needle"),
+    [
+        (["--sweep", "nonsense=1,2"], "unknown setting 'nonsense'"),
+        (["--K", "0"], "must be > 0"),
+        (["--N", "0,4"], "must be >= 1"),
+        (["--sweep", "mu"], "KEY=VALUES"),
+        (["--K", "0.1", "--set", "K=0.2"], "both swept and fixed"),
+        (["--K", "0.1", "--controller", "nope"], "unknown controller"),
+        ([], "nothing to sweep"),
+        (["--K", "0.1", "--jobs", "0"], "--jobs"),
+    ],
+)
+def test_bad_input_exits_2_with_one_line(scenario, tmp_path, capsys, extra, needle):
+    assert main(_argv(scenario, tmp_path / "out", *extra)) == 2
+    err = capsys.readouterr().err.strip()
+    assert needle in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "out" / "tune.csv").exists()
+
+
+def test_dask_missing_names_the_extra(scenario, tmp_path, capsys, monkeypatch):
+    real_import = builtins.__import__
+
+    def no_dask(name, *a, **k):
+        if name == "dask" or name.startswith("dask."):
+            raise ImportError(f"No module named {name!r}")
+        return real_import(name, *a, **k)
+
+    monkeypatch.setattr(builtins, "__import__", no_dask)
+    argv = _argv(scenario, tmp_path / "out", "--K", "0.1", "--dask", "tcp://127.0.0.1:1")
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert "pip install 'mpc_bench[dask]'" in err and len(err.splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_dask_cluster_gives_the_local_table(scenario, tmp_path):
+    distributed = pytest.importorskip("dask.distributed")
+    argv = ["--K", "0.065,50", "--N", "4,8", "--iterations", "5"]
+    assert main(_argv(scenario, tmp_path / "local", *argv, "--jobs", "1")) == 0
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+    ) as cluster:
+        dask_out = tmp_path / "dask"
+        assert main(_argv(scenario, dask_out, *argv, "--dask", cluster.scheduler_address)) == 0
+
+    def strip(rows):
+        return [{k: v for k, v in r.items() if k not in tune.TIMING_COLUMNS} for r in rows]
+
+    local, remote = _rows(tmp_path / "local"), _rows(dask_out)
+    assert strip(remote) == strip(local)
+    assert all(not math.isnan(float(r["time_p99_s"])) for r in remote)
