@@ -25,6 +25,7 @@ from typing import Any
 from .errors import ConfigError
 
 TUNE_GAP_EVERY = 10  #: default of --gap-every: J* on every 10th step keeps sweeps fast
+DIVERGED_GAP = 1.0  #: a median relative gap above this counts as divergence (see is_diverged)
 GOOD_GAP = 1e-3  #: "cheapest cell whose median relative gap is below this"
 PAPER = {"K": 0.065, "N": 16}  #: the paper's setting, marked in every heatmap
 #: timing columns: the only ones that may differ between two runs of the same sweep
@@ -368,6 +369,22 @@ def _num(m: dict[str, Any], key: str) -> float:
     return math.nan if v is None else float(v)
 
 
+def is_diverged(m: dict[str, Any]) -> bool:
+    """A cell diverged if the controller reported a diverged step, a value went non-finite, or
+    the median plan costs more than twice the optimum (gap > DIVERGED_GAP: the descent does not
+    converge although no single step tripped the controller's own test, e.g. the closed-loop
+    cost creeping up to 1e302 at K = 0.21, N = 4 on fig4)."""
+    gap = m.get("gap_rel_median") if m.get("gap_defined") else None
+    cost = m.get("closed_loop_cost")
+    return bool(
+        int(m.get("diverged_steps") or 0) > 0
+        or not m.get("finite", True)
+        or cost is None
+        or not math.isfinite(float(cost))
+        or (gap is not None and float(gap) > DIVERGED_GAP)
+    )
+
+
 def cell_row(sweep: Sweep, cell, record: dict[str, Any] | None) -> dict[str, Any]:
     row: dict[str, Any] = dict(sweep.values[cell.name])
     row.update(scenario=cell.scenario, controller=cell.controller, run=cell.name)
@@ -382,7 +399,7 @@ def cell_row(sweep: Sweep, cell, record: dict[str, Any] | None) -> dict[str, Any
     diverged_steps = int(m.get("diverged_steps") or 0)
     row.update(
         status="ok",
-        diverged=bool(diverged_steps > 0 or not m.get("finite", True)),
+        diverged=is_diverged(m),
         diverged_steps=diverged_steps,
         success=bool(m.get("success")),
         closed_loop_cost=_num(m, "closed_loop_cost"),
@@ -580,7 +597,7 @@ def plot_heatmaps(sweep: Sweep, rows, configs, fig_dir: Path) -> list[Path]:
         # can overflow to 1e300 and would flatten the scale); diverged cells saturate
         stable = [g[np.isfinite(g) & ~x] for g, x in grids.values()]
         finite = np.concatenate(stable or [[]])
-        if not finite.size:
+        if not finite.size or metric == "diverged_steps":
             finite = np.concatenate([g[np.isfinite(g)] for g, _ in grids.values()] or [[]])
         finite = finite[np.abs(finite) < 1e100]
         if log:
@@ -618,8 +635,13 @@ def plot_heatmaps(sweep: Sweep, rows, configs, fig_dir: Path) -> list[Path]:
                         color="white" if dark else "black", zorder=4,
                     )  # fmt: skip
                 for i, j in zip(*np.nonzero(x), strict=True):
-                    ax.plot([j - 0.4, j + 0.4], [i - 0.4, i + 0.4], color="k", lw=0.8)
-                    ax.plot([j - 0.4, j + 0.4], [i + 0.4, i - 0.4], color="k", lw=0.8)
+                    # white X on the dark end of the colour map, black elsewhere
+                    v = g[i, j]
+                    level = norm(v) if np.isfinite(v) and (v > 0 or not log) else 0.5
+                    light = level > 0.55 if cmap == "Reds" else level < 0.3
+                    kw = {"color": "white" if light else "k", "lw": 0.8}
+                    ax.plot([j - 0.4, j + 0.4], [i - 0.4, i + 0.4], **kw)
+                    ax.plot([j - 0.4, j + 0.4], [i + 0.4, i - 0.4], **kw)
                 if pk is not None and pn is not None:
                     ax.add_patch(_frame(pk, pn))
                 colname = ", ".join(
@@ -742,10 +764,11 @@ def summary_text(sweep: Sweep, rows, configs, front, boundary, elapsed_s, jobs_t
         "Swept: " + "; ".join(f"{k} = {_values_text(vs)}" for k, vs in sweep.axes.items()) + ".",
         f"Scenarios: {', '.join(sweep.scenarios)}; controller(s): {', '.join(sweep.controllers)}; "
         f"fixed: {', '.join(f'{k}={_fmt_value(v)}' for k, v in sweep.fixed.items())}.",
-        f"{len(rows)} cells ({sum(r['status'] == 'ok' for r in rows)} ok) in {elapsed_s:.0f} s, "
-        f"{jobs_text}.",
+        f"{len(rows)} cells, {sum(r['status'] == 'ok' for r in rows)} ok; {jobs_text}, "
+        f"{elapsed_s:.0f} s.",
         "A configuration is judged by its worst scenario: largest median gap, p99 step time and "
-        "peak steering rate, summed closed-loop cost, diverged if it diverged on any scenario. "
+        "peak steering rate, summed closed-loop cost, diverged if it diverged on any scenario "
+        "(a diverged step, a non-finite value, or a median gap above 1). "
         "Timings depend on the machine and load; gaps and costs do not.",
         "",
     ]
@@ -767,24 +790,34 @@ def summary_text(sweep: Sweep, rows, configs, front, boundary, elapsed_s, jobs_t
 
     good = [c for c in ok if math.isfinite(c["gap_rel_median"]) and c["gap_rel_median"] < GOOD_GAP]
     cheapest = min(good, key=lambda c: c["time_p99_s"]) if good else None
+    good_ok = [c for c in good if c["success"]]
+    cheapest_ok = min(good_ok, key=lambda c: c["time_p99_s"]) if good_ok else None
     best_rows = [
         crow("lowest gap median", best("gap_rel_median")),
         crow("lowest p99 time", best("time_p99_s")),
         crow("lowest peak steering rate", best("steer_rate_peak_cmd")),
         crow("lowest closed-loop cost", best("closed_loop_cost")),
         crow(f"cheapest with gap median < {GOOD_GAP:g}", cheapest),
+        crow(f"cheapest with gap median < {GOOD_GAP:g} and success", cheapest_ok),
     ]
     lines += _section("Best configuration per criterion (non-diverged)", _table(cols, best_rows))
-    if cheapest is not None:
-        lines += [
-            f"Cheapest configuration with a median gap below {GOOD_GAP:g}: "
-            + ", ".join(f"{k} = {_fmt_value(cheapest[k])}" for k in axes)
-            + f" (p99 {cheapest['time_p99_s'] * 1e3:.3f} ms, gap median "
-            f"{cheapest['gap_rel_median']:.3g}).",
-            "",
-        ]
-    else:
-        lines += [f"No non-diverged configuration has a median gap below {GOOD_GAP:g}.", ""]
+
+    def sentence(what, c):
+        if c is None:
+            return f"No non-diverged configuration {what}."
+        return (
+            f"Cheapest configuration (lowest p99 step time) {what}: "
+            + ", ".join(f"{k} = {_fmt_value(c[k])}" for k in axes)
+            + f" (p99 {c['time_p99_s'] * 1e3:.3f} ms, gap median {c['gap_rel_median']:.3g}, "
+            + ("every set point reached" if c["success"] else "not every set point reached")
+            + ")."
+        )
+
+    lines += [
+        sentence(f"with a median gap below {GOOD_GAP:g}", cheapest),
+        sentence(f"with a median gap below {GOOD_GAP:g} that also succeeds", cheapest_ok),
+        "",
+    ]
     if boundary:
         others = [k for k in axes if k != "K"]
         bcols = ["controller", *others, "smallest K diverged", "largest K not diverged", "note"]
@@ -850,13 +883,14 @@ def main(args) -> int:
                 c.status = "resumed"
     n_todo = sum(c.status == "pending" for c in sweep.cells)
     if args.dask is not None:
-        jobs_text = f"Dask scheduler {args.dask}"
+        jobs_text = f"{n_todo} run on the Dask scheduler {args.dask}"
     else:
         jobs = bench._jobs(args.jobs, max(1, n_todo))
-        jobs_text = f"{jobs} local job(s)"
+        jobs_text = f"{n_todo} run in {jobs} local job(s)"
+    if n_todo < len(sweep.cells):
+        jobs_text += f", {len(sweep.cells) - n_todo} resumed"
     print(
-        f"tune: {len(sweep.cells)} cells ({n_todo} to run, {len(sweep.cells) - n_todo} resumed), "
-        f"{jobs_text}, out {out}",
+        f"tune: {len(sweep.cells)} cells ({jobs_text}), out {out}",
         file=sys.stderr,
     )
     progress = not args.no_progress and sys.stderr.isatty()

@@ -142,7 +142,10 @@ def test_tiny_local_sweep_outputs_diverged_marks_and_resume(scenario, tmp_path, 
     text = (out / "summary.md").read_text()
     assert "## Divergence boundary in K" in text and "lowest gap median" in text
     assert "| pmp | 4 | 5 | 50 | 0.065 |" in text
-    assert "Cheapest configuration with a median gap below 0.001: K = 0.065" in text
+    assert (
+        "Cheapest configuration (lowest p99 step time) with a median gap below 0.001: K = 0.065"
+        in text
+    )
 
     # the heatmaps mark exactly the diverged cells
     sweep = tune.build_sweep(build_parser().parse_args([*argv, "--jobs", "1"]))
