@@ -215,13 +215,19 @@ def _same_settings(cell: Cell, record: dict[str, Any]) -> bool:
     )
 
 
-def finished_record(cell: Cell, runs_dir: Path) -> dict[str, Any] | None:
+def finished_record(cell: Cell, runs_dir: Path, require_trace: bool = True) -> dict | None:
+    """The cell's run.json if it exists and was run with the same settings, else None.
+
+    ``require_trace=False`` accepts a run without its trace.csv (the committed tune sweep keeps
+    only run.json)."""
     path = runs_dir / cell.name / "run.json"
     try:
         rec = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
-    return rec if _same_settings(cell, rec) and (path.parent / "trace.csv").is_file() else None
+    if not _same_settings(cell, rec):
+        return None
+    return rec if not require_trace or (path.parent / "trace.csv").is_file() else None
 
 
 # ----------------------------------------------------------------------------- workers
@@ -253,7 +259,7 @@ def run_one(source: str, controller: str, config: str, overrides, runs_dir: str)
         return {"status": "failed", "error": msg, "elapsed_s": time.perf_counter() - t}
 
 
-def _jobs(requested: int | None, n_cells: int) -> int:
+def jobs_for(requested: int | None, n_cells: int) -> int:
     cores = os.cpu_count() or 1
     if requested is not None and requested < 1:
         raise ConfigError(f"--jobs {requested} must be >= 1")
@@ -267,7 +273,7 @@ def _jobs(requested: int | None, n_cells: int) -> int:
     return max(1, min(jobs, n_cells))
 
 
-class _Progress:
+class Progress:
     def __init__(self, total: int, enabled: bool):
         from tqdm import tqdm
 
@@ -294,7 +300,7 @@ def run_matrix(cells: list[Cell], runs_dir: Path, jobs: int, progress: bool) -> 
     """Run the pending cells; True if interrupted (Ctrl-C)."""
     pending = [c for c in cells if c.status == "pending"]
     done = len(cells) - len(pending)
-    bar = _Progress(len(cells), progress)
+    bar = Progress(len(cells), progress)
     bar.update(done, 0, len(pending))
     interrupted = False
 
@@ -369,7 +375,7 @@ def main(args) -> int:
     cells = build_matrix(args)
     out = Path(args.out)
     runs_dir = out / RUNS_DIR
-    jobs = _jobs(args.jobs, len(cells))
+    jobs = jobs_for(args.jobs, len(cells))
     if args.resume:
         for c in cells:
             if finished_record(c, runs_dir) is not None:

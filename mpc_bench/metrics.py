@@ -110,6 +110,12 @@ def sign_changes(v, deadband: float = DEADBAND) -> int:
 
 
 def closed_loop_metrics(trace, scenario, problem: Problem) -> dict[str, Any]:
+    # a diverged run has huge values by design: its metrics say so (inf), without warnings
+    with np.errstate(over="ignore", invalid="ignore"):
+        return _closed_loop_metrics(trace, scenario, problem)
+
+
+def _closed_loop_metrics(trace, scenario, problem: Problem) -> dict[str, Any]:
     r = problem.normalised_distance(trace.actual[:, 1:3]).min(axis=-1)
     # at a standstill the measured angles are undefined (SPEC §3): no distance there
     r = np.where(trace.actual[:, 0] >= RHO_HOLD, r, np.inf)

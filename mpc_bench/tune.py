@@ -14,7 +14,6 @@ p99 time and steering rate, summed closed-loop cost; diverged if it diverged any
 from __future__ import annotations
 
 import itertools
-import json
 import math
 import sys
 import time
@@ -274,21 +273,10 @@ def build_sweep(args) -> Sweep:
 
 
 def finished_record(cell, runs_dir: Path) -> dict[str, Any] | None:
-    """The cell's run.json if it exists and was run with the same settings (trace.csv may be
-    gone: the committed sweep keeps only run.json)."""
-    from .io import to_jsonable
+    """The cell's run.json with the same settings; its trace.csv may be gone (git-ignored)."""
+    from .bench import finished_record as bench_finished
 
-    try:
-        rec = json.loads((runs_dir / cell.name / "run.json").read_text())
-    except (OSError, ValueError):
-        return None
-    same = (
-        rec.get("scenario") == cell.scenario
-        and rec.get("controller") == cell.controller
-        and rec.get("config_name") == cell.config
-        and rec.get("settings") == to_jsonable(cell.settings)
-    )
-    return rec if same else None
+    return bench_finished(cell, runs_dir, require_trace=False)
 
 
 # ----------------------------------------------------------------------------- execution
@@ -318,7 +306,7 @@ def run_dask(cells, runs_dir: Path, address: str, progress: bool) -> bool:
     client = _dask_client(address)
     pending = [c for c in cells if c.status == "pending"]
     done = len(cells) - len(pending)
-    bar = bench._Progress(len(cells), progress)
+    bar = bench.Progress(len(cells), progress)
     interrupted = False
     try:
         from dask.distributed import as_completed
@@ -885,7 +873,7 @@ def main(args) -> int:
     if args.dask is not None:
         jobs_text = f"{n_todo} run on the Dask scheduler {args.dask}"
     else:
-        jobs = bench._jobs(args.jobs, max(1, n_todo))
+        jobs = bench.jobs_for(args.jobs, max(1, n_todo))
         jobs_text = f"{n_todo} run in {jobs} local job(s)"
     if n_todo < len(sweep.cells):
         jobs_text += f", {len(sweep.cells) - n_todo} resumed"
