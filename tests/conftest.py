@@ -33,6 +33,33 @@ def short_scenario(duration=1.0, setpoints=((0.0, 0.3, 1.2, 0.3),), initial=(0.3
     )
 
 
+#: a 1-second scenario file (one target) for the command-level tests (bench, compare, tune)
+TINY_SCENARIO = """description = "test: one target, one second"
+robot = "cob3"
+duration = 1.0
+x_max = 3.141592653589793
+
+[initial]
+rho = 0.3
+phi = 0.0
+theta = 0.0
+
+[[setpoints]]
+t = 0.0
+rho = 0.3
+phi = 0.4
+theta = 0.3
+"""
+
+
+@pytest.fixture()
+def scenario(tmp_path):
+    """Path of :data:`TINY_SCENARIO` written to a temporary folder."""
+    path = tmp_path / "tiny.toml"
+    path.write_text(TINY_SCENARIO)
+    return str(path)
+
+
 #: states near and far from the singular points of cob3 (phi, theta, dphi, dtheta)
 STATES = np.array(
     [

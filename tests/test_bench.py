@@ -12,31 +12,6 @@ from mpc_bench import bench
 from mpc_bench.cli import main
 from mpc_bench.errors import SolverError
 
-SCENARIO = """# A 1-second copy of the fig4_four_targets format for tests.
-description = "test: one target, one second"
-robot = "cob3"
-duration = 1.0
-x_max = 3.141592653589793
-
-[initial]
-rho = 0.3
-phi = 0.0
-theta = 0.0
-
-[[setpoints]]
-t = 0.0
-rho = 0.3
-phi = 0.4
-theta = 0.3
-"""
-
-
-@pytest.fixture()
-def scenario(tmp_path):
-    path = tmp_path / "tiny.toml"
-    path.write_text(SCENARIO)
-    return str(path)
-
 
 def _bench(scenario, out, *extra):
     argv = ["bench", "--scenarios", scenario, "--out", str(out), "--no-progress"]

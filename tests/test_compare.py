@@ -5,23 +5,9 @@ from __future__ import annotations
 import json
 
 import pytest
+from conftest import TINY_SCENARIO
 
 from mpc_bench.cli import main
-
-SCENARIO = """description = "test: one target, one second"
-duration = 1.0
-
-[initial]
-rho = 0.3
-phi = 0.0
-theta = 0.0
-
-[[setpoints]]
-t = 0.0
-rho = 0.3
-phi = 0.4
-theta = 0.3
-"""
 
 ROW_KEYS = {
     "scenario",
@@ -40,7 +26,7 @@ ROW_KEYS = {
 @pytest.fixture(scope="module")
 def bench_out(tmp_path_factory):
     d = tmp_path_factory.mktemp("cmp")
-    (d / "tiny.toml").write_text(SCENARIO)
+    (d / "tiny.toml").write_text(TINY_SCENARIO)
     out = d / "out"
     argv = ["bench", "--scenarios", str(d / "tiny.toml"), "--controllers", "pmp,pf"]
     assert (

@@ -90,6 +90,32 @@ class Controller(ABC):
     def smoothed_cost(self, x0, xdot_d, U) -> float:
         return self.eval_problem.cost(x0, xdot_d, U, "smoothed")
 
+    def plan_result(
+        self,
+        x0,
+        xdot_d,
+        U,
+        status: str,
+        iterations: int,
+        *,
+        cost=None,
+        solver_time_s: float = math.nan,
+        info=None,
+    ) -> StepResult:
+        """The StepResult of a plan U: u_0, the predicted states and the smoothed cost (SPEC §4;
+        pass ``cost`` when the controller already has it)."""
+        return StepResult(
+            u=U[0].copy(),
+            status=status,
+            iterations=iterations,
+            cost=self.smoothed_cost(x0, xdot_d, U) if cost is None else cost,
+            xdot_d=xdot_d,
+            U=U,
+            X=self.problem.predict(x0, U),
+            solver_time_s=solver_time_s,
+            info=info or {},
+        )
+
     # ---------------------------------------------------------------- to implement
     def _build(self) -> None:  # noqa: B027 - optional hook
         """Build solver objects and functions once (timed as build_time_s)."""

@@ -129,14 +129,4 @@ class IpoptController(Controller):
             self._X = X
             self._lam_x, self._lam_g = lam_x, lam_g
         self._U = U
-        return StepResult(
-            u=U[0].copy(),
-            status=status,
-            iterations=iters,
-            cost=self.smoothed_cost(x0, xdot_d, U),
-            xdot_d=xdot_d,
-            U=U,
-            X=self.eval_problem.predict(x0, U),
-            solver_time_s=t_solver,
-            info=info,
-        )
+        return self.plan_result(x0, xdot_d, U, status, iters, solver_time_s=t_solver, info=info)

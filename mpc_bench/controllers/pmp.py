@@ -47,23 +47,8 @@ class PMPController(Controller):
         limit = self.diverge_factor * max(abs(J_warm), 1.0)
         if not (np.isfinite(U).all() and math.isfinite(cost)) or cost > limit:
             self._U = warm
-            return StepResult(
-                u=warm[0].copy(),
-                status="diverged",
-                iterations=self.iterations,
-                cost=self.smoothed_cost(x0, xdot_d, warm),
-                xdot_d=xdot_d,
-                U=warm,
-                X=pr.predict(x0, warm),
-                info={"diverged_cost": cost},
+            return self.plan_result(
+                x0, xdot_d, warm, "diverged", self.iterations, info={"diverged_cost": cost}
             )
         self._U = U
-        return StepResult(
-            u=U[0].copy(),
-            status="ok",
-            iterations=self.iterations,
-            cost=cost,
-            xdot_d=xdot_d,
-            U=U,
-            X=pr.predict(x0, U),
-        )
+        return self.plan_result(x0, xdot_d, U, "ok", self.iterations, cost=cost)

@@ -258,14 +258,13 @@ class SQPController(Controller):
                 status = "ok"
                 break
         self._U = U
-        return StepResult(
-            u=U[0].copy(),
-            status=status,
-            iterations=it,
+        return self.plan_result(
+            x0,
+            xdot_d,
+            U,
+            status,
+            it,
             cost=J,
-            xdot_d=xdot_d,
-            U=U,
-            X=self.problem.predict(x0, U),
             solver_time_s=solver_time if timed else math.nan,
             info={
                 "qp_backend": self.backend_name,
@@ -278,14 +277,12 @@ class SQPController(Controller):
 
     def _failed(self, x0, xdot_d, warm, it, solver_time, err) -> StepResult:
         self._U = warm
-        return StepResult(
-            u=warm[0].copy(),
-            status="failed",
-            iterations=it,
-            cost=self.smoothed_cost(x0, xdot_d, warm),
-            xdot_d=xdot_d,
-            U=warm,
-            X=self.problem.predict(x0, warm),
+        return self.plan_result(
+            x0,
+            xdot_d,
+            warm,
+            "failed",
+            it,
             solver_time_s=solver_time,
             info={"qp_backend": self.backend_name, "hessian": self.hessian, "error": err},
         )
