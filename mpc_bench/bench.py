@@ -35,6 +35,8 @@ RUNS_DIR = "runs"
 
 
 def add_arguments(p) -> None:
+    from .settings import add_set_argument
+
     p.add_argument(
         "--controllers",
         default=None,
@@ -55,14 +57,7 @@ def add_arguments(p) -> None:
         help="a named config of setting overrides (repeatable; default: one config 'default' "
         "with the paper settings)",
     )
-    p.add_argument(
-        "--set",
-        dest="sets",
-        action="append",
-        metavar="KEY=VALUE",
-        default=[],
-        help="override a setting in every config (repeatable)",
-    )
+    add_set_argument(p, "override a setting in every config (repeatable)")
     p.add_argument(
         "--jobs",
         type=int,

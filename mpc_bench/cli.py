@@ -14,6 +14,7 @@ import json
 import sys
 
 from .errors import ConfigError, MpcBenchError
+from .settings import add_set_argument
 
 #: command -> (module, help)
 MODULE_COMMANDS = {
@@ -33,17 +34,6 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
-def _add_set(p):
-    p.add_argument(
-        "--set",
-        dest="sets",
-        action="append",
-        metavar="KEY=VALUE",
-        default=[],
-        help="override a setting (repeatable); `mpc-bench list` shows every key",
-    )
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="mpc-bench", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", parser_class=_Parser, required=True)
@@ -54,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="one closed-loop run: scenario × controller")
     p.add_argument("--scenario", required=True, help="shipped scenario name or a TOML path")
     p.add_argument("--controller", required=True, help="controller name (see `list`)")
-    _add_set(p)
+    add_set_argument(p)
     p.add_argument("--out", default="results/runs", help="output folder (default results/runs)")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
 
@@ -65,7 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--target", nargs=2, type=float, required=True, metavar=("PHI", "THETA"))
     p.add_argument("--robot", default="cob3", help="robot preset or TOML path")
-    _add_set(p)
+    add_set_argument(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
     for name, (module, help_) in MODULE_COMMANDS.items():

@@ -20,7 +20,9 @@ def add_arguments(p) -> None:
     p.add_argument("name", nargs="?", help="scenario name or path (for `plot scenario`)")
     p.add_argument("--controllers", default="pmp,pf", help="comma-separated (default pmp,pf)")
     p.add_argument("--out", default="results/figures", help="output folder")
-    p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE")
+    from .settings import add_set_argument
+
+    add_set_argument(p)
 
 
 def main(args) -> int:

@@ -62,6 +62,8 @@ PRESETS = {
 
 
 def add_arguments(p) -> None:
+    from .settings import add_set_argument
+
     vals = "VALUES"
     spec = "comma list and/or ranges a:b:nN (N points) or a:b:logN (N log-spaced points)"
     p.add_argument("--K", metavar=vals, default=None, help=f"PMP step widths: {spec}")
@@ -85,14 +87,7 @@ def add_arguments(p) -> None:
         "fig4_four_targets, fig5_singular_passes)",
     )
     p.add_argument("--controller", default="pmp", help="controller(s), comma-separated (pmp)")
-    p.add_argument(
-        "--set",
-        dest="sets",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="fixed override of a setting in every cell (repeatable)",
-    )
+    add_set_argument(p, "fixed override of a setting in every cell (repeatable)")
     p.add_argument(
         "--gap-every",
         type=int,

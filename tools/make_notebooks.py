@@ -10,13 +10,16 @@ import nbformat as nbf
 
 SETUP = """import os
 
-from IPython.display import Image, Markdown, display
+from IPython.display import Image, display
 
 from mpc_bench import plots
 
 # test mode (the test suite sets it): short runs, coarse grids
 FAST = os.environ.get("MPC_BENCH_NOTEBOOK_FAST") == "1"
-show = lambda fig: display(Image(plots.png_bytes(fig, dpi=80 if FAST else 110)))"""
+
+
+def show(fig):
+    display(Image(plots.png_bytes(fig, dpi=80 if FAST else 110)))"""
 
 NOTEBOOKS = {
     "01_potential_landscape.ipynb": [
@@ -79,6 +82,7 @@ NOTEBOOKS = {
         ("md", "## The claims in numbers"),
         (
             "code",
+            "from IPython.display import Markdown\n\n"
             "rows, metrics = claims.run_claims([scenario('fig4_four_targets'), "
             "scenario('fig5_singular_passes')])\n"
             "verdicts = {label: claims.verdicts(metrics, label) for label, _ in "
