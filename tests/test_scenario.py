@@ -98,7 +98,7 @@ def test_shipped_scenario_loads_and_validates(name):
     assert s.name == name
     assert s.path is not None and s.path.endswith(f"{name}.toml")
     assert s.description.strip()
-    assert 6.0 <= s.duration <= 16.0
+    assert 6.0 <= s.duration <= 20.0
     assert s.x_max == pytest.approx(math.pi)
     assert s.setpoints
     times = [sp.t for sp in s.setpoints]
@@ -458,3 +458,12 @@ def test_file_errors_name_the_file(tmp_path):
     with pytest.raises(ScenarioError) as info:
         load_scenario(str(f))
     assert str(info.value).startswith(str(f) + ": setpoints[0].theta = nan")
+
+
+def test_joystick_random_leaves_time_to_reach_the_last_target():
+    for seed in range(5):
+        sps = joystick_random_setpoints(seed, 20.0, 2.5, 4.0)
+        assert sps[-1].t <= 20.0 - 2.5
+        assert sps[0].t == 0.0
+        gaps = np.diff([sp.t for sp in sps])
+        assert ((gaps >= 2.5) & (gaps <= 4.0)).all()
