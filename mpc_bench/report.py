@@ -269,6 +269,7 @@ def report_markdown(cells, step_data, *, elapsed_s: float, interrupted: bool, fi
                 c.scenario,
                 _label(c),
                 _f(m.get("time_p50_s", math.nan) * 1e3, ".3f"),
+                _f(m.get("time_p95_s", math.nan) * 1e3, ".3f"),
                 _f(m.get("time_p99_s", math.nan) * 1e3, ".3f"),
                 _f(m.get("time_max_s", math.nan) * 1e3, ".3f"),
                 str(m.get("deadline_misses", "-")),
@@ -278,7 +279,16 @@ def report_markdown(cells, step_data, *, elapsed_s: float, interrupted: bool, fi
     parts.append(
         _md_table(
             "Step time per cell",
-            ["scenario", "controller", "p50 [ms]", "p99 [ms]", "max [ms]", "misses", "setup [ms]"],
+            [
+                "scenario",
+                "controller",
+                "p50 [ms]",
+                "p95 [ms]",
+                "p99 [ms]",
+                "max [ms]",
+                "misses",
+                "setup [ms]",
+            ],
             rows,
         )
     )
