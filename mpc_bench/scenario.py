@@ -648,7 +648,8 @@ def joystick_random_setpoints(
     """Seeded random set points held for random times, as from a joystick.
 
     From ``t_start`` until ``duration`` [s]: each set point is held for a time uniform in
-    ``[hold_min, hold_max]`` [s] (none starts less than ``hold_min`` before the end); ``phi`` is uniform in [-pi, pi), ``theta`` uniform in
+    ``[hold_min, hold_max]`` [s] (none starts less than ``hold_min`` before the end); ``phi``
+    is uniform in [-pi, pi), ``theta`` uniform in
     ``[-theta_max, theta_max]``, ``rho`` fixed or uniform in ``rho = (lo, hi)`` [m/s].  With
     ``min_r > 0`` a target closer than ``min_r`` (normalised distance ``r_i`` with a = 0.5,
     b = 0.15, Fig. 3) to any row of ``singular_points`` (shape (K, 2), (phi, theta)) is drawn

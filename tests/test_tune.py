@@ -8,7 +8,7 @@ import math
 
 import pytest
 
-from mpc_bench import bench, tune
+from mpc_bench import bench, tune, tune_plots
 from mpc_bench.cli import build_parser, main
 from mpc_bench.errors import ConfigError
 
@@ -111,7 +111,7 @@ def test_tiny_local_sweep_outputs_diverged_marks_and_resume(scenario, tmp_path, 
         by_k.setdefault(float(r["K"]), set()).add(r["diverged"])
         float(r["gap_rel_median"]), float(r["time_p99_s"]), float(r["closed_loop_cost"])
     assert by_k == {0.065: {"False"}, 50.0: {"True"}}  # K = 50 makes pmp diverge
-    for stem in [h[1] for h in tune.HEATMAPS] + ["pareto_time_p99_vs_gap"]:
+    for stem in [h[1] for h in tune_plots.HEATMAPS] + ["pareto_time_p99_vs_gap"]:
         png = out / "figures" / f"{stem}.png"
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     text = (out / "summary.md").read_text()
@@ -125,7 +125,9 @@ def test_tiny_local_sweep_outputs_diverged_marks_and_resume(scenario, tmp_path, 
     # the heatmaps mark exactly the diverged cells
     sweep = tune.build_sweep(build_parser().parse_args([*argv, "--jobs", "1"]))
     table = [tune.cell_row(sweep, c, tune.finished_record(c, out / "runs")) for c in sweep.cells]
-    grids = tune.heatmap_cells(sweep, table, tune.configurations(sweep, table), "gap_rel_median")
+    grids = tune_plots.heatmap_cells(
+        sweep, table, tune.configurations(sweep, table), "gap_rel_median"
+    )
     g, x = grids[("tiny", "pmp", (5,))]
     assert x.tolist() == [[False, True], [False, True]]  # rows N = 4, 8; columns K = 0.065, 50
     assert (g > 0).all()
