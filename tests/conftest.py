@@ -2,12 +2,22 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
+from hypothesis import settings as hypothesis_settings
 
 from mpc_bench.robot import cob3
 from mpc_bench.scenario import parse_scenario
 from mpc_bench.settings import resolve
+
+
+# No per-example deadline (a loaded CI machine is slow, not wrong); in CI the examples are
+# derandomised so that a run is reproducible.
+hypothesis_settings.register_profile("default", deadline=None)
+hypothesis_settings.register_profile("ci", deadline=None, derandomize=True)
+hypothesis_settings.load_profile("ci" if os.environ.get("CI") else "default")
 
 
 @pytest.fixture(scope="session")
