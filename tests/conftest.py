@@ -12,7 +12,6 @@ from mpc_bench.robot import cob3
 from mpc_bench.scenario import parse_scenario
 from mpc_bench.settings import resolve
 
-
 # No per-example deadline (a loaded CI machine is slow, not wrong); in CI the examples are
 # derandomised so that a run is reproducible.
 hypothesis_settings.register_profile("default", deadline=None)
