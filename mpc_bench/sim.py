@@ -20,6 +20,8 @@ Documented choices (README, "Closed loop"):
 - wheel set points of one period are computed in one vectorised call, the nearest branch taken
   relative to the set point at the start of the period;
 - when the measured ρ is below ``RHO_HOLD`` the controller keeps its own (φ, θ) (both undefined);
+  when the measured θ is within ``POLE_BAND`` of ±π/2 (a pure rotation), where φ is undefined and
+  every φ describes the same twist, x_0 takes the set point's φ;
 - θ of x_0 is clipped to [−π/2, π/2] (the spherical form has no θ beyond the poles);
 - if the controller raises, the step is recorded as ``failed`` and u = 0 is applied (the ICM
   keeps its velocity); if it returns a non-finite u the same happens.
@@ -35,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from .problem import POLE_BAND
 from .robot import twist_to_spherical, wrap_angle
 
 #: steering position gain of the wheel-module servo [1/s]
@@ -126,7 +129,10 @@ class ClosedLoop:
             m_rho, m_phi, m_theta = meas_hist[j_meas]
             x0 = own.copy()
             if m_rho >= RHO_HOLD:
-                x0[0], x0[1] = m_phi, m_theta
+                x0[1] = m_theta
+                # at the poles (pure rotation) φ is undefined and every φ is the same twist:
+                # take the set point's, so that no spurious φ error is left to steer away
+                x0[0] = m_phi if abs(m_theta) <= 0.5 * math.pi - POLE_BAND else target[0]
             x0[0] = wrap_angle(x0[0])
             x0[1] = min(max(x0[1], -0.5 * math.pi), 0.5 * math.pi)
 

@@ -122,3 +122,19 @@ def test_pmp_closed_loop_deterministic(robot):
     np.testing.assert_array_equal(a.u, b.u)
     # and it moves toward the set point
     assert a.actual[-1, 1] > 0.3
+
+
+def test_pole_measurement_takes_the_set_point_phi(robot, settings):
+    # at theta = pi/2 every phi is the same twist: x0 takes the set point's phi, not the noise
+    sc = short_scenario(
+        duration=0.1, setpoints=((0.0, 0.3, 0.5, 0.0),), initial=(0.3, 1.0, math.pi / 2)
+    )
+    c = Hold(settings, robot)
+    simulate(sc, robot, settings, c)
+    assert c.calls[0][0] == pytest.approx(0.5)
+    assert c.calls[0][1] == pytest.approx(math.pi / 2)
+    # away from the pole the measured phi is used
+    sc = short_scenario(duration=0.1, setpoints=((0.0, 0.3, 0.5, 0.0),), initial=(0.3, 1.0, 0.3))
+    c = Hold(settings, robot)
+    simulate(sc, robot, settings, c)
+    assert c.calls[0][0] == pytest.approx(1.0)
