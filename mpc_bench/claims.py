@@ -90,13 +90,17 @@ def verdicts(metrics: Mapping[tuple[str, str], Mapping[str, Any]], pf: str = "pf
             fast = None if na == nb else bool(na > nb)
         else:
             fast = bool(ta <= (1 + SPEED_TOL) * tb and na >= nb)
+        common = (
+            "no set point reached by both"
+            if math.isnan(ta)
+            else f"mean reach {ta:.2f} s vs {tb:.2f} s over common set points"
+        )
         out.append(
             {
                 "scenario": sc,
                 "claim": "as fast",
                 "holds": fast,
-                "evidence": f"mean reach {ta:.2f} s vs {tb:.2f} s over common set points; "
-                f"reached {na} vs {nb}",
+                "evidence": f"{common}; reached {na} vs {nb}",
             }
         )
         oa, ob = oscillations(a), oscillations(b)
