@@ -176,7 +176,8 @@ def compute_gaps(trace, controller, every: int, reference=None) -> dict[str, Any
     The reference is IPOPT at tolerance 1e-10, best of the controller's own plan, the shifted
     previous reference and zero.  Returns per-step arrays (``gap_steps``, ``gap_abs``,
     ``gap_rel``, ``J_star``) and the summary (median, p95, max; ``reference_failures``: steps
-    whose gap is below −1e-9·|J*|, i.e. the reference lost to the controller).
+    whose gap is below −1e-9·|J*|, i.e. the reference lost to the controller;
+    ``reference_unsolved``: steps where IPOPT converged from no start, left without a gap).
     """
     from .reference import ReferenceSolver, gap, reference_failed
 
@@ -186,12 +187,15 @@ def compute_gaps(trace, controller, every: int, reference=None) -> dict[str, Any
     steps = np.arange(0, trace.t.size, every)
     J_star = np.full(steps.size, np.nan)
     g_abs, g_rel = np.full(steps.size, np.nan), np.full(steps.size, np.nan)
-    fails = 0
+    fails = unsolved = 0
     for n, k in enumerate(steps):
         U = trace.U[k]
         if not np.isfinite(U).all():
             continue
         res = ref.solve(trace.x0[k], trace.xdot_d[k], [U, np.zeros_like(U)])
+        if res.status != "ok":  # no start converged: no trustworthy J* at this step
+            unsolved += 1
+            continue
         J = controller.eval_problem.cost(trace.x0[k], trace.xdot_d[k], U, "smoothed")
         J_star[n] = res.J_star
         g_abs[n], g_rel[n] = gap(J, res.J_star)
@@ -211,6 +215,7 @@ def compute_gaps(trace, controller, every: int, reference=None) -> dict[str, Any
         "gap_rel_p95": _pct(g_rel[ok], 95),
         "gap_rel_max": float(g_rel[ok].max()) if ok.any() else math.nan,
         "reference_failures": int(fails),
+        "reference_unsolved": int(unsolved),
     }
 
 
@@ -222,4 +227,6 @@ GAP_SUMMARY_KEYS = (
     "gap_rel_p95",
     "gap_rel_max",
     "reference_failures",
+    "reference_unsolved",
+    "gap_every",
 )

@@ -17,7 +17,7 @@ import numpy as np
 
 from . import io
 from .controllers import build_controller
-from .metrics import closed_loop_metrics, compute_gaps, time_metrics
+from .metrics import GAP_SUMMARY_KEYS, closed_loop_metrics, compute_gaps, time_metrics
 from .robot import load_undercarriage
 from .scenario import Scenario, load_scenario
 from .settings import resolve
@@ -59,9 +59,7 @@ def run_cell(
     metrics["iterations_mean"] = float(np.mean(trace.iterations))
     metrics.update(closed_loop_metrics(trace, sc, ctrl.eval_problem))
     gaps = compute_gaps(trace, ctrl, int(settings["gap_every"])) if ctrl.plans else {}
-    for k, v in gaps.items():
-        if k.startswith("gap_") and np.ndim(v) == 0 or k == "reference_failures":
-            metrics[k] = v
+    metrics.update({k: gaps[k] for k in GAP_SUMMARY_KEYS if k in gaps})
     metrics["gap_defined"] = bool(gaps.get("gap_defined", False))
     record = {
         "schema": SCHEMA,
