@@ -299,13 +299,22 @@ def report_markdown(cells, step_data, *, elapsed_s: float, interrupted: bool, fi
         if m.get("gap_defined"):
             g = [_f(m.get(k)) for k in ("gap_rel_median", "gap_rel_p95", "gap_rel_max")]
             g.append(str(m.get("reference_failures", "-")))
+            g.append(str(m.get("reference_unsolved", "-")))
         else:
-            g = ["undefined"] * 3 + ["-"]
+            g = ["undefined"] * 3 + ["-", "-"]
         rows.append([c.scenario, _label(c), *g])
     parts.append(
         _md_table(
             "Relative optimality gap (J - J*) / max(|J*|, 1e-9)",
-            ["scenario", "controller", "median", "p95", "max", "reference failures"],
+            [
+                "scenario",
+                "controller",
+                "median",
+                "p95",
+                "max",
+                "reference failures",
+                "reference unsolved",
+            ],
             rows,
         )
     )
