@@ -226,3 +226,31 @@ def test_list_shows_scenarios_controllers_settings(capsys):
     assert {c["name"] for c in out["controllers"]} >= {"pmp"}
     keys = {s["key"]: s for s in out["settings"]}
     assert keys["K"]["default"] == 0.065 and keys["N"]["unit"] == "steps"
+
+
+ROBOT3 = """name = "tri"
+positions = [[0.25, 0.0], [-0.125, 0.2165], [-0.125, -0.2165]]
+wheel_radius = 0.075
+steer_offset = 0.0
+steer_drive_coupling = 0.0
+steer_rate_max = 10.0
+steer_acc_max = 40.0
+drive_rate_max = 12.0
+drive_acc_max = 25.0
+d_max = 0.25
+"""
+
+
+@pytest.mark.parametrize("controller", ["pmp", "sqp-rti"])
+def test_other_robot_from_a_file_end_to_end(tmp_path, capsys, controller):
+    """A three-wheel robot given as data runs through scenario, simulator and metrics."""
+    (tmp_path / "tri.toml").write_text(ROBOT3)
+    path = _write(tmp_path, SCEN_OK.replace("duration = 0.2", 'duration = 0.4\nrobot = "tri.toml"'))
+    rc = main(["run", "--scenario", path, "--controller", controller, "--out", str(tmp_path / "o")])
+    assert rc == 0, capsys.readouterr().err
+    rec = json.loads((tmp_path / "o" / f"s__{controller}" / "run.json").read_text())
+    assert rec["robot"]["name"] == "tri"
+    assert np.shape(rec["problem"]["singular_points"]) == (6, 2)  # 2M for M = 3
+    assert rec["metrics"]["finite"]
+    header = (tmp_path / "o" / f"s__{controller}" / "trace.csv").read_text().splitlines()[0]
+    assert "beta_3" in header and "beta_4" not in header
