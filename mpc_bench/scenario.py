@@ -100,13 +100,9 @@ DEFAULT_ROBOT = "cob3"
 DEFAULT_X_MAX = math.pi  # [rad/s], paper Fig. 4 and Fig. 5
 DEFAULT_INITIAL = (0.3, 0.0, 0.0)  # (rho [m/s], phi [rad], theta [rad])
 
-# Normalisation of the distance to a singular point used by the generator's min_r (Fig. 3).
-_R_A, _R_B = 0.5, 0.15
 _MAX_RESAMPLES = 1000
-_COB3_D_MAX = 0.29908  # [m], SPEC §2; fallback only while mpc_bench.robot is unavailable
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
 _HALF_PI = math.pi / 2.0
-_TWO_PI = 2.0 * math.pi
 
 _TOP_KEYS = (
     "name",
@@ -428,7 +424,7 @@ def _parse_generator(
             f"generator.t_start = {t_start!r}; explicit set points must precede the generated "
             "ones, so raise t_start"
         )
-    singular = robot.singular_points("generator.min_r") if min_r > 0.0 else None
+    singular = robot.singular_points() if min_r > 0.0 else None
     try:
         return joystick_random_setpoints(
             seed,
@@ -549,84 +545,55 @@ class _Validator:
                 f"{where}: vx = vy = omega = 0 has no direction; to stop, write rho = 0.0 "
                 "with the phi and theta to keep"
             )
-        rho, phi, theta = robot.to_spherical(vx, vy, omega, where)
+        rho, phi, theta = robot.to_spherical(vx, vy, omega)
         return rho, _wrap(phi), theta
 
 
 class _Robot:
-    """The scenario's robot, validated against ``mpc_bench.robot`` when that is importable."""
+    """The scenario's robot: a preset name or a robot file, loaded only when a key needs it."""
 
     def __init__(self, name: str, v: _Validator, base_dir: Path | None) -> None:
+        from .robot import PRESETS
+
         self.v = v
-        self.module = _robot_module()
         self._uc = None
         candidate = Path(name)
         if not candidate.is_absolute() and base_dir is not None:
             candidate = base_dir / candidate
-        presets = getattr(self.module, "PRESETS", {DEFAULT_ROBOT: None})
-        if name in presets:
+        if name in PRESETS:
             self.ident = name
         elif candidate.is_file():
             self.ident = str(candidate.resolve())
-        elif self.module is None:
-            self.ident = name  # cannot validate yet; the simulator will
         else:
             v.fail(
-                f"robot = {name!r} is neither a preset ({', '.join(sorted(presets))}) nor an "
+                f"robot = {name!r} is neither a preset ({', '.join(sorted(PRESETS))}) nor an "
                 "existing robot file; use a preset name or a path to a robot TOML file"
             )
 
-    def _undercarriage(self, key: str):
+    def _undercarriage(self):
         if self._uc is None:
-            if self.module is None:
-                self.v.fail(
-                    f"{key} needs mpc_bench.robot, which is not importable; fix the installation"
-                )
+            from .robot import load_undercarriage
+
             try:
-                self._uc = self.module.load_undercarriage(self.ident)
+                self._uc = load_undercarriage(self.ident)
             except MpcBenchError as exc:
                 self.v.fail(f"robot = {self.ident!r}: {exc}")
         return self._uc
 
-    def d_max(self, key: str) -> float:
-        if self.module is None and self.ident == DEFAULT_ROBOT:
-            return _COB3_D_MAX
-        return float(self._undercarriage(key).d_max)
+    def to_spherical(self, vx: float, vy: float, omega: float):
+        from .robot import twist_to_spherical
 
-    def to_spherical(self, vx: float, vy: float, omega: float, key: str):
-        d_max = self.d_max(key)
-        if self.module is not None:
-            rho, phi, theta = self.module.twist_to_spherical(vx, vy, omega, d_max)
-            return float(rho), float(phi), float(theta)
-        w = omega * d_max
-        v_lin = math.hypot(vx, vy)
-        return math.hypot(v_lin, w), math.atan2(vy, vx), math.atan2(w, v_lin)
+        rho, phi, theta = twist_to_spherical(vx, vy, omega, self._undercarriage().d_max)
+        return float(rho), float(phi), float(theta)
 
-    def singular_points(self, key: str) -> np.ndarray:
-        return np.asarray(self._undercarriage(key).singular_points(), dtype=float)
-
-
-def _robot_module():
-    """``mpc_bench.robot`` if importable, else None (it is imported lazily on purpose)."""
-    try:
-        import mpc_bench.robot as robot
-    except ModuleNotFoundError as exc:
-        if exc.name == "mpc_bench.robot":
-            return None
-        raise
-    return robot
+    def singular_points(self) -> np.ndarray:
+        return np.asarray(self._undercarriage().singular_points(), dtype=float)
 
 
 def _wrap(a: float) -> float:
-    """Wrap an angle to (-pi, pi]; values in range are returned unchanged."""
-    if -math.pi < a <= math.pi:
-        return a
-    w = a + _TWO_PI * math.floor((math.pi - a) / _TWO_PI)
-    if w > math.pi:
-        w -= _TWO_PI
-    elif w <= -math.pi:
-        w += _TWO_PI
-    return w
+    from .robot import wrap_angle
+
+    return float(wrap_angle(a))
 
 
 # --------------------------------------------------------------------------------------------
@@ -660,6 +627,11 @@ def joystick_random_setpoints(
     rho_lo, rho_hi = (rho, rho) if np.isscalar(rho) else rho
     if min_r > 0.0 and singular_points is None:
         raise ScenarioError("min_r > 0 needs the robot's singular points")
+    if min_r > 0.0:
+        from .problem import Problem, ProblemConfig
+
+        # r_i with Fig. 3's a = 0.5, b = 0.15 (the ProblemConfig defaults)
+        distance = Problem(ProblemConfig(), singular_points).normalised_distance
     rng = np.random.default_rng(seed)
     out: list[SetPoint] = []
     t = float(t_start)
@@ -668,7 +640,7 @@ def joystick_random_setpoints(
         for _ in range(_MAX_RESAMPLES):
             phi = float(rng.uniform(-math.pi, math.pi))
             theta = float(rng.uniform(-theta_max, theta_max))
-            if min_r <= 0.0 or _min_distance(phi, theta, singular_points) >= min_r:
+            if min_r <= 0.0 or distance(np.array([phi, theta])).min() >= min_r:
                 break
         else:
             raise ScenarioError(
@@ -679,9 +651,3 @@ def joystick_random_setpoints(
         out.append(SetPoint(t, r, _wrap(phi), theta))
         t += float(rng.uniform(hold_min, hold_max))
     return tuple(out)
-
-
-def _min_distance(phi: float, theta: float, points: np.ndarray) -> float:
-    """Smallest normalised distance r_i from (phi, theta) to the singular points (Fig. 3)."""
-    dphi = (phi - points[:, 0] + math.pi) % _TWO_PI - math.pi
-    return float(np.min(np.hypot(dphi / _R_A, (theta - points[:, 1]) / _R_B)))
