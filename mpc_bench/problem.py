@@ -33,6 +33,10 @@ POTENTIALS = ("smoothed", "original")
 #: error is taken as zero (SPEC §4).
 POLE_BAND = 0.05
 
+#: floor on r_i in the original potential, which is infinite at r_i = 0: there it stays finite
+#: (μ·1e18) with a zero gradient, instead of turning every later number into NaN
+R_FLOOR = 1e-9
+
 
 def _wrap_fast(a):
     """Wrap to (-π, π] up to one rounding at the interval ends: the hot-path wrap of Δφ.
@@ -144,18 +148,26 @@ def simulate(x0, U, dt: float) -> np.ndarray:
     return X
 
 
+def set_point_error(phi, theta, target):
+    """(e_φ, e_θ) = (wrap(φ_d − φ), θ_d − θ) toward the set point, broadcasting over φ, θ.
+
+    e_φ is 0 when the target is a pure rotation (|θ_d| within ``POLE_BAND`` of π/2), where φ
+    is undefined (SPEC §4).  Shared by the desired velocity and the potential-field controller.
+    """
+    phi_d, theta_d = float(target[0]), float(target[1])
+    e_theta = theta_d - np.asarray(theta, dtype=float)
+    if abs(theta_d) > 0.5 * math.pi - POLE_BAND:
+        return np.zeros(np.broadcast_shapes(np.shape(phi), e_theta.shape)), e_theta
+    return np.asarray(wrap_angle(phi_d - np.asarray(phi, dtype=float))), e_theta
+
+
 def desired_velocity(x0, target, cfg: ProblemConfig) -> np.ndarray:
     """Held desired ICM velocity ẋ_d, eq. (18)-(22), pointing *toward* the set point.
 
     The φ error is wrapped (the short way round) and set to zero when the target is a pure
     rotation (|θ_d| within ``POLE_BAND`` of π/2), where φ is undefined.
     """
-    phi0, theta0 = float(x0[0]), float(x0[1])
-    phi_d, theta_d = float(target[0]), float(target[1])
-    e_phi = float(wrap_angle(phi_d - phi0))
-    if abs(theta_d) > 0.5 * math.pi - POLE_BAND:
-        e_phi = 0.0
-    e_theta = theta_d - theta0
+    e_phi, e_theta = (float(e) for e in set_point_error(x0[0], x0[1], target))
     x_eq = np.array([cfg.kp * e_phi, cfg.kp * e_theta])
     n = math.hypot(x_eq[0], x_eq[1])
     if n > cfg.x_max:
@@ -231,8 +243,7 @@ class Problem:
         r2 = (D * D * self._inv_ab2).sum(-1)
         mu = self.cfg.mu
         if kind == "original":
-            with np.errstate(divide="ignore"):
-                w = np.maximum(0.0, 1.0 / np.sqrt(r2) - self._inv_r0)
+            w = np.maximum(0.0, 1.0 / np.sqrt(np.maximum(r2, R_FLOOR**2)) - self._inv_r0)
             return (mu * w * w).sum(-1)
         w = np.maximum(0.0, 1.0 / np.sqrt(r2 + self.cfg.eps**2) - self._inv_r0)
         return (mu * w**3 / (w + self.cfg.delta)).sum(-1)
@@ -245,9 +256,8 @@ class Problem:
         r2 = (D * S).sum(-1)
         mu = self.cfg.mu
         if kind == "original":
-            # J = μ w², w = 1/r - 1/r0;  ∂J/∂z = -2μ w / r³ · S
-            with np.errstate(divide="ignore", invalid="ignore"):
-                inv_r = 1.0 / np.sqrt(r2)
+            # J = μ w², w = 1/r - 1/r0;  ∂J/∂z = -2μ w / r³ · S  (r floored at R_FLOOR)
+            inv_r = 1.0 / np.sqrt(np.maximum(r2, R_FLOOR**2))
             w = np.maximum(0.0, inv_r - self._inv_r0)
             J = mu * w * w
             c = -2.0 * mu * w * inv_r**3
@@ -331,7 +341,7 @@ class Problem:
         dy = Z[:N, 1:2] * (1.0 / cfg.b) - self._Cth_b
         r2 = dx * dx + dy * dy
         if cfg.potential == "original":
-            inv_r = 1.0 / np.sqrt(r2)
+            inv_r = 1.0 / np.sqrt(np.maximum(r2, R_FLOOR**2))
             w = np.maximum(inv_r - self._inv_r0, 0.0)
             c = (-2.0 * cfg.mu) * w * inv_r**3
         else:

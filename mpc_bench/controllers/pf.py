@@ -37,12 +37,8 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError
-from ..problem import POLE_BAND
-from ..robot import wrap_angle
+from ..problem import R_FLOOR, Problem, ProblemConfig, set_point_error  # noqa: F401 (R_FLOOR: re-export)
 from .base import Controller, StepResult
-
-#: floor on the normalised distance r_i: the original potential is infinite at r_i = 0
-R_FLOOR = 1e-9
 
 #: The two presets of SPEC §5.1.  ``x_max = None`` means "the ``x_max`` setting" (the scenario's);
 #: ``order`` 1: v = −∇U saturated; ``order`` 2: m v̇ = −∇U − k_v v, v saturated.
@@ -80,45 +76,29 @@ def preset(name: str) -> dict[str, Any]:
 
 
 def attractive_error(phi, theta, target) -> np.ndarray:
-    """e = (wrap(φ_d − φ), θ_d − θ) of SPEC §4, e_φ = 0 for a pure-rotation target: (..., 2)."""
-    phi_d, theta_d = float(target[0]), float(target[1])
-    phi = np.asarray(phi, dtype=float)
-    theta = np.asarray(theta, dtype=float)
-    if abs(theta_d) > 0.5 * math.pi - POLE_BAND:
-        e_phi = np.zeros(np.broadcast_shapes(phi.shape, theta.shape))
-    else:
-        e_phi = np.asarray(wrap_angle(phi_d - phi), dtype=float)
-    return np.stack(np.broadcast_arrays(e_phi, theta_d - theta), axis=-1)
+    """e of SPEC §4 (:func:`mpc_bench.problem.set_point_error`) stacked as (..., 2)."""
+    return np.stack(np.broadcast_arrays(*set_point_error(phi, theta, target)), axis=-1)
 
 
-def repulsive_field(P, singular_points, eta: float, r0: float, a: float, b: float):
-    """(U_rep, ∇U_rep) of η Σ_i (1/r_i − 1/r0)², r_i ≤ r0, at points P (..., 2).
-
-    The original form of eq. (13), r_i floored at :data:`R_FLOOR`.  Shapes (...,) and (..., 2).
-    """
-    P = np.asarray(P, dtype=float)
-    C = np.asarray(singular_points, dtype=float)
-    D = P[..., None, :] - C  # (..., 2M, 2)
-    D[..., 0] = wrap_angle(D[..., 0])
-    inv_ab2 = np.array([1.0 / a**2, 1.0 / b**2])
-    S = D * inv_ab2  # ½ ∂(r²)/∂(φ, θ)
-    r = np.maximum(np.sqrt((D * S).sum(-1)), R_FLOOR)
-    w = np.maximum(0.0, 1.0 / r - 1.0 / r0)
-    # ∂/∂z η w² = 2η w · (−1/r²) · ∂r/∂z,  ∂r/∂z = S/r
-    c = -2.0 * eta * w / r**3
-    return eta * (w * w).sum(-1), (c[..., None] * S).sum(-2)
+def repulsive_problem(singular_points, eta: float, r0: float, a: float, b: float) -> Problem:
+    """The PF's repulsive field η Σ_i (1/r_i − 1/r0)² is the original potential of eq. (13)
+    with μ = η: a :class:`~mpc_bench.problem.Problem` on the PF's own r0, a, b."""
+    cfg = ProblemConfig(mu=eta, r0=r0, a=a, b=b, potential="original")
+    return Problem(cfg, singular_points)
 
 
-def potential_field(P, target, singular_points, params: dict[str, Any]):
+def potential_field(P, target, singular_points, params: dict[str, Any], repulsive=None):
     """(U, ∇U) of the PF potential at points P (..., 2) for the set point (φ_d, θ_d).
 
-    ``params`` is a preset of :data:`PF_PRESETS` (keys kp, eta, r0, a, b).
+    ``params`` is a preset of :data:`PF_PRESETS` (keys kp, eta, r0, a, b); ``repulsive`` the
+    prebuilt :func:`repulsive_problem` (built here if not given).
     """
     P = np.asarray(P, dtype=float)
-    e = attractive_error(P[..., 0], P[..., 1], target)
-    U_rep, g_rep = repulsive_field(
-        P, singular_points, params["eta"], params["r0"], params["a"], params["b"]
+    rep = repulsive or repulsive_problem(
+        singular_points, params["eta"], params["r0"], params["a"], params["b"]
     )
+    e = attractive_error(P[..., 0], P[..., 1], target)
+    U_rep, g_rep = rep.potential_grad(P, "original")
     kp = params["kp"]
     return 0.5 * kp * (e * e).sum(-1) + U_rep, g_rep - kp * e
 
@@ -141,13 +121,15 @@ class PFController(Controller):
             self.params["x_max"] = float(self.settings["x_max"])
         self.dt = float(self.settings["dt"])
         self.C = np.asarray(self.robot.singular_points(), dtype=float)
+        p = self.params
+        self._repulsive = repulsive_problem(self.C, p["eta"], p["r0"], p["a"], p["b"])
 
     def _reset(self) -> None:
         pass  # stateless: the velocity of the previous step comes back in x0
 
     def field(self, phi_theta, target):
         """(U, ∇U) of this controller's potential at points (..., 2)."""
-        return potential_field(phi_theta, target, self.C, self.params)
+        return potential_field(phi_theta, target, self.C, self.params, self._repulsive)
 
     def velocity(self, x0, target) -> np.ndarray:
         """The ICM velocity v_new at the end of the period starting at x0 (module docstring)."""
