@@ -179,8 +179,7 @@ def cmd_solve(args) -> int:
     robot = load_undercarriage(args.robot)
     ctrl = build_controller(args.controller, settings, robot)
     res = ctrl.step(x0, target)
-    U = res.U if res.U is not None else None
-    cost = ctrl.smoothed_cost(x0, res.xdot_d, U) if U is not None else math.nan
+    U, cost = res.U, res.cost  # the smoothed cost of U (nan for a controller without a plan)
     config = ctrl.problem.config_dict()
     config.update(K=settings["K"], iterations=settings["iterations"])
     out = {

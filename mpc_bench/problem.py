@@ -104,8 +104,6 @@ class ProblemConfig:
         for name in ("kp", "q33", "q44", "mu", "eps", "delta"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name} = {getattr(self, name)} must be >= 0")
-        if self.potential == "smoothed" and self.eps == 0 and self.delta == 0:
-            pass  # equals the original; allowed, the limit case of SPEC §4
 
     @property
     def Q(self) -> np.ndarray:

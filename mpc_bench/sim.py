@@ -31,6 +31,7 @@ A run is deterministic: nothing here depends on wall time except the recorded ti
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -201,18 +202,12 @@ class ClosedLoop:
 
 def _active_setpoint(sc, t):
     """(index, set point) active at t; index -1 before the first (the initial state holds)."""
-    idx = -1
-    for i, sp in enumerate(sc.setpoints):
-        if sp.t <= t + 1e-12:
-            idx = i
-        else:
-            break
-    return idx, sc.setpoint_at(t)
+    i = bisect.bisect_right(sc.setpoints, t + 1e-12, key=lambda sp: sp.t) - 1
+    return i, (sc.setpoints[i] if i >= 0 else sc.setpoint_at(t))
 
 
 def _allocate(S, P, M, controller) -> Trace:
     N = controller.cfg.N if getattr(controller, "plans", False) else 0
-    nan = np.full
     return Trace(
         t=np.zeros(S),
         target=np.zeros((S, 3)),
@@ -221,12 +216,12 @@ def _allocate(S, P, M, controller) -> Trace:
         x0=np.zeros((S, 4)),
         xdot_d=np.zeros((S, 2)),
         u=np.zeros((S, 2)),
-        U=nan((S, N, 2), np.nan) if N else None,
+        U=np.full((S, N, 2), np.nan) if N else None,
         status=[""] * S,
         iterations=np.zeros(S, dtype=int),
-        cost=nan(S, np.nan),
-        wall_time_s=nan(S, np.nan),
-        solver_time_s=nan(S, np.nan),
+        cost=np.full(S, np.nan),
+        wall_time_s=np.full(S, np.nan),
+        solver_time_s=np.full(S, np.nan),
         tp=np.zeros(P),
         cmd=np.zeros((P, 5)),
         actual=np.zeros((P, 3)),

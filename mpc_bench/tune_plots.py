@@ -184,6 +184,14 @@ def _frame(j: int, i: int):
     return Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, edgecolor="red", lw=2.0, zorder=5)
 
 
+def _gap_time(configs) -> tuple[list[float], list[float]]:
+    """x, y of the Pareto plot: median gap (floored for the log axis), p99 step time [ms]."""
+    return (
+        [max(c["gap_rel_median"], GAP_FLOOR) for c in configs],
+        [c["time_p99_s"] * 1e3 for c in configs],
+    )
+
+
 def plot_pareto(sweep: Sweep, configs, front, fig_dir: Path) -> Path:
     from .plots import new_figure, save_figure
 
@@ -200,27 +208,30 @@ def plot_pareto(sweep: Sweep, configs, front, fig_dir: Path) -> Path:
                 continue
             lab = ", ".join(f"{k}={v}" for k, v in (("iterations", it), ("N", n)) if v is not None)
             ax.scatter(
-                [max(c["gap_rel_median"], GAP_FLOOR) for c in pts],
-                [c["time_p99_s"] * 1e3 for c in pts],
+                *_gap_time(pts),
                 marker=markers[b % len(markers)], color=f"C{a}", s=22, alpha=0.8,
                 label=lab or None,
             )  # fmt: skip
+
+    def xy(cs):  # (median gap floored for the log axis, p99 step time in ms)
+        return [max(c["gap_rel_median"], GAP_FLOOR) for c in cs], [
+            c["time_p99_s"] * 1e3 for c in cs
+        ]
+
     div = [c for c in ok if c["diverged"]]
     if div:
         ax.scatter(
-            [max(c["gap_rel_median"], GAP_FLOOR) for c in div],
-            [c["time_p99_s"] * 1e3 for c in div],
+            *_gap_time(div),
             marker="x", color="k", s=30, label="diverged (not on the front)",
         )  # fmt: skip
     if front:
         ax.step(
-            [max(c["gap_rel_median"], GAP_FLOOR) for c in front],
-            [c["time_p99_s"] * 1e3 for c in front],
+            *_gap_time(front),
             where="post", color="k", lw=1.2, label="Pareto front",
         )  # fmt: skip
     paper = [c for c in ok if c.get("K") == PAPER["K"] and c.get("N") == PAPER["N"]]
     for c in paper:
-        ax.scatter([max(c["gap_rel_median"], GAP_FLOOR)], [c["time_p99_s"] * 1e3],
+        ax.scatter(*_gap_time([c]),
                    marker="*", s=120, facecolor="none", edgecolor="red", zorder=5)  # fmt: skip
     if paper:
         ax.scatter([], [], marker="*", s=120, facecolor="none", edgecolor="red",
