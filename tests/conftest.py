@@ -42,6 +42,12 @@ def short_scenario(duration=1.0, setpoints=((0.0, 0.3, 1.2, 0.3),), initial=(0.3
     )
 
 
+def solve_argv(controller="pmp", state="0 0 0 0", target="1 0.5", *extra):
+    """argv of `mpc-bench solve` (state and target as space-separated numbers)."""
+    return ["solve", "--controller", controller, "--state", *state.split(),
+            "--target", *target.split(), *extra]  # fmt: skip
+
+
 #: a 1-second scenario file (one target) for the command-level tests (bench, compare, tune)
 TINY_SCENARIO = """description = "test: one target, one second"
 robot = "cob3"

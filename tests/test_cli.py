@@ -8,6 +8,7 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import solve_argv
 
 from mpc_bench.cli import main
 
@@ -63,28 +64,8 @@ def test_bad_scenario_file(tmp_path, capsys, case):
         (["run", "--scenario", "fig4_four_targets", "--controller", "pmp", "--set", "N=0"], "N"),
         (["run", "--scenario", "fig4_four_targets", "--controller", "pmp", "--set", "zz=1"], "zz"),
         (["run", "--scenario", "fig4_four_targets", "--controller", "pmp", "--set", "N=x"], "N"),
-        (
-            ["solve", "--controller", "pmp", "--state", "0", "0", "0", "0", "--target", "0", "2"],
-            "theta",
-        ),
-        (
-            [
-                "solve",
-                "--controller",
-                "pmp",
-                "--state",
-                "0",
-                "0",
-                "0",
-                "0",
-                "--target",
-                "0",
-                "0",
-                "--set",
-                "qp_backend",
-            ],
-            "KEY=VALUE",
-        ),
+        (solve_argv("pmp", "0 0 0 0", "0 2"), "theta"),
+        (solve_argv("pmp", "0 0 0 0", "0 0", "--set", "qp_backend"), "KEY=VALUE"),
     ],
 )
 def test_user_mistakes_one_line_exit_2(capsys, tmp_path, argv, word):
@@ -123,22 +104,7 @@ def test_no_traceback_in_a_real_process(tmp_path):
 
 
 def test_solve_json_has_every_field(capsys):
-    rc = main(
-        [
-            "solve",
-            "--controller",
-            "pmp",
-            "--state",
-            "0.5",
-            "0.5",
-            "0",
-            "0",
-            "--target",
-            "1.5",
-            "0.9",
-            "--json",
-        ]
-    )
+    rc = main(solve_argv("pmp", "0.5 0.5 0 0", "1.5 0.9", "--json"))
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
     for k in ("x0", "target", "xdot_d", "U", "cost", "status", "iterations", "solve_time_s"):
@@ -169,26 +135,7 @@ def test_solve_json_has_every_field(capsys):
 
 
 def test_solve_set_changes_config(capsys):
-    main(
-        [
-            "solve",
-            "--controller",
-            "pmp",
-            "--state",
-            "0",
-            "0",
-            "0",
-            "0",
-            "--target",
-            "1",
-            "0",
-            "--set",
-            "N=5",
-            "--set",
-            "K=0.01",
-            "--json",
-        ]
-    )
+    main(solve_argv("pmp", "0 0 0 0", "1 0", "--set", "N=5", "--set", "K=0.01", "--json"))
     out = json.loads(capsys.readouterr().out)
     assert np.shape(out["U"]) == (5, 2) and out["config"]["K"] == 0.01
 

@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import STATES, TARGETS, short_scenario
+from conftest import STATES, TARGETS, short_scenario, solve_argv
 
 from mpc_bench.cli import main
 from mpc_bench.controllers import availability, build_controller, controller_names
@@ -85,23 +85,7 @@ def test_short_closed_loop(robot, name):
 @pytest.mark.parametrize("name", AVAILABLE)
 @pytest.mark.parametrize("bad", ["K=0", "N=0", "nosuchkey=1", "dt=-0.02"])
 def test_bad_settings_one_line(capsys, name, bad):
-    rc = main(
-        [
-            "solve",
-            "--controller",
-            name,
-            "--state",
-            "0",
-            "0",
-            "0",
-            "0",
-            "--target",
-            "1",
-            "0.5",
-            "--set",
-            bad,
-        ]
-    )
+    rc = main(solve_argv(name, "0 0 0 0", "1 0.5", "--set", bad))
     assert rc == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and bad.split("=")[0] in err[0]
