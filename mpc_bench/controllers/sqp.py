@@ -114,9 +114,7 @@ class SQPController(Controller):
 
     def _reset(self) -> None:
         self._U = np.zeros((self.cfg.N, 2))
-        reset = getattr(self.qp, "reset", None)  # persistent backends forget their warm start
-        if reset is not None:
-            reset()
+        self.qp.reset()  # a persistent backend forgets its warm start
 
     # ---------------------------------------------------------------- model
     def _potential_hessian_psd(self, P, out=None) -> np.ndarray:

@@ -4,6 +4,7 @@ Every backend has the same interface, built for one QP size n::
 
     backend = make_qp_backend(name, n)
     d, ok, solver_time_s = backend.solve(P, q)        # min ½dᵀPd + qᵀd, optional lb/ub on d
+    backend.reset()                                   # forget any warm start (start of a run)
 
 with P dense and symmetric (n, n), ``ok`` False when the backend did not solve the QP, and
 ``solver_time_s`` the backend-reported time of that solve (nan where none is reported).

@@ -100,6 +100,9 @@ class QPSolversBackend:
             self._indices = np.tile(np.arange(n, dtype=np.int32), n)
             self._indptr = np.arange(0, n * n + 1, n, dtype=np.int32)
 
+    def reset(self) -> None:
+        """Nothing to forget: qpsolvers builds a fresh solver on every call."""
+
     def solve(self, P, q, lb=None, ub=None):
         P = np.asarray(P, dtype=float)
         if self.dense:
