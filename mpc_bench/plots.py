@@ -25,14 +25,13 @@ from matplotlib.colors import LogNorm
 from matplotlib.figure import Figure
 from matplotlib.patches import Ellipse
 
-from .controllers import build_controller
 from .controllers.pf import potential_field
 from .controllers.pf import preset as pf_preset
 from .io import atomic_write_bytes
 from .robot import load_undercarriage
 from .scenario import Scenario, load_scenario
 from .settings import resolve
-from .sim import Trace, simulate
+from .sim import Trace
 
 #: the goal configuration of the paper's Fig. 3 (φ, θ) [rad]
 FIG3_GOAL = (0.5 * math.pi, 2.0 * math.pi / 7.0)
@@ -351,18 +350,15 @@ def run_traces(
 ) -> tuple[dict[str, Trace], Scenario, Any, dict[str, Any]]:
     """Closed loops of ``scenario`` under each controller: (traces, scenario, robot, settings).
 
-    Settings are the defaults, then the scenario's ``x_max``, then ``settings_overrides``.
+    Each run is a :func:`mpc_bench.run.run_cell` (settings: the defaults, then the scenario's
+    ``x_max``, then ``settings_overrides``).
     """
-    from .run import run_settings
+    from .run import run_cell, run_settings
 
     sc = load_scenario(scenario) if isinstance(scenario, str | os.PathLike) else scenario
-    robot = load_undercarriage(sc.robot)
-    settings = run_settings(sc, dict(settings_overrides or {}))
-    traces = {
-        name: simulate(sc, robot, settings, build_controller(name, settings, robot))
-        for name in controllers
-    }
-    return traces, sc, robot, settings
+    overrides = dict(settings_overrides or {})
+    traces = {name: run_cell(sc, name, overrides).trace for name in controllers}
+    return traces, sc, load_undercarriage(sc.robot), run_settings(sc, overrides)
 
 
 def plot_scenario(
