@@ -83,7 +83,8 @@ def cmd_list(args) -> int:
     for n in controller_names():
         ok, hint = availability(n)
         try:
-            desc = get_controller(n).description
+            cls = get_controller(n)
+            desc = f"{cls.description} [settings: {', '.join(('problem', *cls.scopes))}]"
         except MpcBenchError:
             desc = ""
         ctrls.append((n, ok, hint, desc))

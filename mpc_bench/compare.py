@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from .errors import MpcBenchError
+from .metrics import percentile
 
 KEY = ("scenario", "controller", "config")
 GAP_KEYS = ("gap_rel_median", "gap_rel_p95", "gap_rel_max")
@@ -61,8 +62,9 @@ def find_runs(paths) -> list[Path]:
 
 
 def _pct(x: np.ndarray, q: float) -> float | None:
-    x = x[np.isfinite(x)]
-    return float(np.percentile(x, q)) if x.size else None
+    """:func:`mpc_bench.metrics.percentile`, None (JSON null) where undefined."""
+    v = percentile(x, q)
+    return None if math.isnan(v) else v
 
 
 def _max(x: np.ndarray) -> float | None:

@@ -37,7 +37,8 @@ RHO_STOP = 0.01  #: [m/s]
 DEADBAND = 0.05  #: [rad/s]
 
 
-def _pct(x, q) -> float:
+def percentile(x, q) -> float:
+    """q-th percentile of the finite values of x (nan if there is none)."""
     x = np.asarray(x, dtype=float)
     x = x[np.isfinite(x)]
     return float(np.percentile(x, q)) if x.size else math.nan
@@ -46,12 +47,12 @@ def _pct(x, q) -> float:
 def time_metrics(wall, solver, budget_s: float) -> dict[str, Any]:
     wall = np.asarray(wall, dtype=float)
     return {
-        "time_p50_s": _pct(wall, 50),
-        "time_p95_s": _pct(wall, 95),
-        "time_p99_s": _pct(wall, 99),
+        "time_p50_s": percentile(wall, 50),
+        "time_p95_s": percentile(wall, 95),
+        "time_p99_s": percentile(wall, 99),
         "time_max_s": float(np.nanmax(wall)) if np.isfinite(wall).any() else math.nan,
         "time_mean_s": float(np.nanmean(wall)) if np.isfinite(wall).any() else math.nan,
-        "solver_time_p50_s": _pct(solver, 50),
+        "solver_time_p50_s": percentile(solver, 50),
         "deadline_misses": int((wall > budget_s).sum()),
         "budget_s": budget_s,
     }
@@ -208,11 +209,11 @@ def compute_gaps(trace, controller, every: int, reference=None) -> dict[str, Any
         "J_star": J_star,
         "gap_abs": g_abs,
         "gap_rel": g_rel,
-        "gap_abs_median": _pct(g_abs[ok], 50),
-        "gap_abs_p95": _pct(g_abs[ok], 95),
+        "gap_abs_median": percentile(g_abs[ok], 50),
+        "gap_abs_p95": percentile(g_abs[ok], 95),
         "gap_abs_max": float(g_abs[ok].max()) if ok.any() else math.nan,
-        "gap_rel_median": _pct(g_rel[ok], 50),
-        "gap_rel_p95": _pct(g_rel[ok], 95),
+        "gap_rel_median": percentile(g_rel[ok], 50),
+        "gap_rel_p95": percentile(g_rel[ok], 95),
         "gap_rel_max": float(g_rel[ok].max()) if ok.any() else math.nan,
         "reference_failures": int(fails),
         "reference_unsolved": int(unsolved),

@@ -213,11 +213,6 @@ def plot_pareto(sweep: Sweep, configs, front, fig_dir: Path) -> Path:
                 label=lab or None,
             )  # fmt: skip
 
-    def xy(cs):  # (median gap floored for the log axis, p99 step time in ms)
-        return [max(c["gap_rel_median"], GAP_FLOOR) for c in cs], [
-            c["time_p99_s"] * 1e3 for c in cs
-        ]
-
     div = [c for c in ok if c["diverged"]]
     if div:
         ax.scatter(

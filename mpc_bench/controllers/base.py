@@ -49,7 +49,7 @@ class Controller(ABC):
 
     name: ClassVar[str]
     description: ClassVar[str]
-    #: setting scopes this controller reads besides "problem" (for documentation and `list`)
+    #: setting scopes this controller reads besides "problem" (shown by `mpc-bench list`)
     scopes: ClassVar[tuple[str, ...]] = ()
     plans: ClassVar[bool] = True
 
