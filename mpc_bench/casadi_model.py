@@ -25,6 +25,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from .constraints import Limits, steer_rate_terms
 from .errors import ConfigError
 from .problem import ProblemConfig, potential_of_s, shift_horizon, wrap_fast
 
@@ -64,6 +65,16 @@ def step_expr(cfg: ProblemConfig, x, u):
         x[2] + u[0] * dt,
         x[3] + u[1] * dt,
     )
+
+
+def steer_rate_expr(limits: Limits, x):
+    """c_i(x) of every wheel for one symbolic state x = (φ, θ, φ̇, θ̇), an (M, 1) SX: the
+    regularised steering rate of eq. (4), from :func:`mpc_bench.constraints.steer_rate_terms`
+    (the numpy constraint's one source) evaluated on CasADi symbols."""
+    cross, n2 = steer_rate_terms(
+        x[0], x[1], x[2], x[3], ca.DM(limits.x_over_d), ca.DM(limits.y_over_d), xp=ca
+    )
+    return cross / (n2 + limits.cfg.sigma**2)
 
 
 def stage_cost_expr(cfg, C, x, xdot_d, kind: str = "smoothed"):

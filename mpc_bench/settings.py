@@ -13,6 +13,7 @@ import math
 from dataclasses import dataclass, fields
 from typing import Any
 
+from .constraints import CONSTRAINTS, SLACK_WEIGHT, U_MAX
 from .errors import ConfigError
 from .problem import ProblemConfig
 
@@ -103,6 +104,34 @@ _OTHER = [
         float,
         positive=True,
         scope="pmp",
+    ),
+    # --- the constrained variant (docs/constraints.md)
+    Setting(
+        "constraints",
+        "none",
+        "-",
+        "problem variant: none (the paper's) | limits (steering-rate limit and a box on u)",
+        str,
+        choices=CONSTRAINTS,
+        scope="limits",
+    ),
+    Setting(
+        "u_max",
+        U_MAX,
+        "rad/s^2",
+        "limits: box on each component of the ICM acceleration u_k",
+        float,
+        positive=True,
+        scope="limits",
+    ),
+    Setting(
+        "slack_weight",
+        SLACK_WEIGHT,
+        "-",
+        "limits: weight w_s of the exact L1 penalty on the steering-rate slack",
+        float,
+        positive=True,
+        scope="limits",
     ),
     # --- compiled backend (README, "Compiled backend")
     Setting(

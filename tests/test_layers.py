@@ -29,6 +29,7 @@ LOWER_LAYERS: list[tuple[str, ...]] = [
     ("mpc_bench", "errors", "io"),  # leaves (the package itself only holds __version__)
     ("robot",),
     ("problem",),
+    ("constraints",),  # the constrained variant: the robot's limits on the problem's plans
     ("casadi_model",),
     # compiled kernels: toolchain and cache, loader, builder, then the controllers' steps
     ("codegen.toolchain", "codegen.cache", "codegen.kernel"),

@@ -19,6 +19,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from ..constraints import Limits, LimitsConfig
+from ..errors import ConfigError
 from ..problem import Problem, ProblemConfig, desired_velocity, shift_horizon
 
 #: statuses shared by all controllers; anything but "ok"/"max_iter" is a failed step.
@@ -77,6 +79,17 @@ class Controller(ABC):
             self.problem
             if self.cfg.potential == "smoothed"
             else Problem(self.cfg.replace(potential="smoothed"), robot.singular_points())
+        )
+        # The constrained variant (docs/constraints.md): only controllers that read the
+        # "limits" scope solve it; asking another one for it is a user mistake.
+        self.limits_cfg = LimitsConfig.from_settings(self.settings, robot)
+        if self.limits_cfg.active and "limits" not in self.scopes:
+            raise ConfigError(
+                f"controller {self.name} does not solve constraints = limits; "
+                "see `mpc-bench list` for the controllers that do"
+            )
+        self.limits = (
+            Limits(self.limits_cfg, robot, self.eval_problem) if self.limits_cfg.active else None
         )
         t = time.perf_counter()
         self._build()
