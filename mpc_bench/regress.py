@@ -6,22 +6,29 @@ compiled tier (:data:`COMPILED`) also ``name[c]`` (``backend=c``) where a C comp
 1. a closed loop on the shipped scenario ``fig4_four_targets`` (no gaps, the entry's backend)
    gives the deterministic figures: total iterations, closed-loop cost and reach times;
 2. the MPC states x_0 of every ``STATE_STRIDE``-th step of that loop (100 states) are replayed
-   through ``controller.step`` in ``ROUNDS`` rounds after one warm-up round (the controller is
-   reset before each round, so warm starts are the same every round).  Every ``CHUNK``
-   controller steps a chunk of a fixed calibration unit is timed in the same process, so slow
-   drift of the machine speed hits both alike: for a numpy entry a numpy kernel
-   (:func:`calibration_unit`), for a compiled entry a small C loop
-   (:func:`mpc_bench.codegen.timing.c_calibration_unit`): each tier is normalised by work of its
-   own kind.  Both are timed by this thread's CPU time (``thread_time_ns``), not the wall clock:
-   a preemption then costs the measurement nothing.  The normalised time is
-   ``mean over states of (median over rounds of that state's step CPU time) / median
-   calibration unit CPU time``: the same state is the same work every round, so the per-state
-   median drops the rounds a neighbour disturbed.  Measured side by side in the same 5
-   processes (load 5 on 2 cores), the ratio to the first process spread 0.99-1.01 (``pmp``),
-   0.97-1.05 (``pmp[c]``) and 0.93-0.99 (``sqp-rti[c]``), against 0.97-1.00, 0.99-1.10 and
-   0.89-0.99 for per-chunk ratios and up to 0.80-1.22 for a minimum over rounds;
+   through ``controller.step`` in ``ROUNDS`` rounds after one warm-up round (every controller
+   is reset before each round, so warm starts are the same every round).  The entries are
+   **interleaved**: a round replays ``CHUNK`` states of every entry in turn (the order rotated
+   from round to round), and after each such chunk a chunk of a fixed calibration unit of that
+   entry's tier is timed: for a numpy entry a numpy kernel (:func:`calibration_unit`), for a
+   compiled entry a small C loop (:func:`mpc_bench.codegen.timing.c_calibration_unit`).  A
+   drift of the machine's speed, at any time scale longer than a few chunks, then hits every
+   entry and every calibration alike.  Everything is timed by this thread's CPU time
+   (``thread_time_ns``), not the wall clock: a preemption then costs the measurement nothing.
+   Per entry, ``step_cpu_s`` is the mean over states of the median over rounds of that
+   state's step CPU time (the same state is the same work every round, so the per-state median
+   drops the rounds a neighbour disturbed);
 3. while timing, the process is pinned to one CPU and the garbage collector is off
-   (:func:`quiet_cpu`).
+   (:func:`quiet_cpu`);
+4. two checks per entry.  The **calibrated** check: ``norm_time_median`` = ``step_cpu_s`` /
+   median calibration CPU time, against the baseline's, fails above ``--threshold``
+   (:data:`DEFAULT_THRESHOLD`); it catches a slowdown of everything, numpy itself included.
+   The **cross-normalised** check (:func:`relative_ratios`): an entry's ``step_cpu_s`` over the
+   geometric mean of the other entries' measured in the same run, against the same ratio in
+   the baseline, fails above ``--relative-threshold`` (:data:`DEFAULT_RELATIVE_THRESHOLD`).
+   Controller work normalises controller work far better than a synthetic unit does, so this
+   check is the sharp one for a slowdown of one controller (README, "Regression gate", has the
+   measured catch and false-alarm rates).
 
 Threshold: :data:`DEFAULT_THRESHOLD` = 1.5, what CI runs with.  The measured between-process
 spread (README, "Regression gate") rules out anything near 1.2 for a gate that must never fail
@@ -61,9 +68,13 @@ import numpy as np
 from . import io
 from .errors import BaselineError, ConfigError, GateFailed, MpcBenchError
 
-SCHEMA = 1
+SCHEMA = 2
 DEFAULT_BASELINE = "results/baseline.json"
 DEFAULT_THRESHOLD = 1.5
+#: threshold of the cross-normalised check (module docstring, step 4)
+DEFAULT_RELATIVE_THRESHOLD = 1.15
+#: the cross-normalised check needs at least this many entries in both now and the baseline
+MIN_RELATIVE = 3
 WORKLOAD_SCENARIO = "fig4_four_targets"
 STATE_STRIDE = 5  #: replay every 5th state of the closed loop (500 steps -> 100 states)
 ROUNDS = 7  #: timed replay rounds (after one warm-up round)
@@ -162,6 +173,7 @@ class BaselineEntry:
     """The gate's measurement of one controller (one entry of the baseline)."""
 
     norm_time_median: float  #: median step CPU time / median calibration CPU time [1]
+    step_cpu_s: float  #: mean over states of the median over rounds of the step CPU time [s]
     step_median_s: float  #: median step wall time of the replay [s]
     calibration_median_s: float  #: median CPU time of one calibration unit [s]
     timed_steps: int  #: controller steps timed
@@ -197,10 +209,23 @@ def quiet_cpu() -> Iterator[None]:
             os.sched_setaffinity(0, before)
 
 
-def measure_controller(name: str, slowdown: Slowdown | None = None) -> BaselineEntry:
-    """The fixed workload of one gate entry (module docstring) → one baseline entry.
+@dataclass
+class _Entry:
+    """One gate entry prepared for timing: its controller, the replayed states, its figures."""
 
-    ``name`` is a controller or ``controller[c]`` (its compiled backend)."""
+    name: str
+    ctrl: Any
+    states: np.ndarray
+    targets: list[tuple[float, float]]
+    unit: Any  #: the calibration unit of its tier
+    figures: dict[str, Any]
+    per_round: list[list[float]]  #: [round][state] step CPU time [s]
+    steps: list[float]  #: step wall times of the timed rounds [s]
+    cal: list[float]  #: calibration-unit CPU times [s]
+
+
+def _prepare(name: str, slowdown: Slowdown | None) -> _Entry:
+    """The closed loop of one entry (its deterministic figures and the states to replay)."""
     from .controllers import build_controller
     from .robot import load_undercarriage
     from .run import run_cell, run_settings
@@ -212,55 +237,102 @@ def measure_controller(name: str, slowdown: Slowdown | None = None) -> BaselineE
     outcome = run_cell(sc, controller, overrides, keep_steps=True)  # replays its states
     tr = outcome.trace
     m = outcome.metrics
-
-    states = tr.x0[::STATE_STRIDE].copy()
-    targets = [(float(p), float(q)) for p, q in tr.target[::STATE_STRIDE, 1:]]
     ctrl = build_controller(controller, run_settings(sc, overrides), load_undercarriage(sc.robot))
     if slowdown is not None:
         _with_slowdown(ctrl, slowdown)
-
-    steps: list[float] = []  # wall time, for the report
-    cal: list[float] = []
     unit = calibration_unit
     if backend:
         from .codegen.timing import c_calibration_unit
 
         unit = c_calibration_unit()
-    with quiet_cpu():
-        norm = _replay(ctrl, states, targets, steps, cal, unit)
-    return BaselineEntry(
-        norm_time_median=norm,
-        step_median_s=statistics.median(steps),
-        calibration_median_s=statistics.median(cal),
-        timed_steps=len(steps),
-        iterations=int(np.sum(tr.iterations)),
-        closed_loop_cost=float(m.closed_loop_cost),
-        reach_times_s=tuple(m.reach_times_s),
-        success=bool(m.success),
+    return _Entry(
+        name=name,
+        ctrl=ctrl,
+        states=tr.x0[::STATE_STRIDE].copy(),
+        targets=[(float(p), float(q)) for p, q in tr.target[::STATE_STRIDE, 1:]],
+        unit=unit,
+        figures={
+            "iterations": int(np.sum(tr.iterations)),
+            "closed_loop_cost": float(m.closed_loop_cost),
+            "reach_times_s": tuple(m.reach_times_s),
+            "success": bool(m.success),
+        },
+        per_round=[],
+        steps=[],
+        cal=[],
     )
 
 
-def _replay(ctrl, states, targets, steps: list[float], cal: list[float], unit) -> float:
-    """Replay ``ROUNDS`` + 1 rounds; the normalised time (module docstring, step 2)."""
-    per_state: list[list[float]] = []  # [round][state]: step CPU time [s]
-    for r in range(ROUNDS + 1):
-        ctrl.reset()
-        round_steps: list[float] = []
-        round_cpu: list[float] = []
-        round_cal: list[float] = []
-        for i, (x0, target) in enumerate(zip(states, targets, strict=True)):
-            t, c = time.perf_counter_ns(), time.thread_time_ns()
-            ctrl.step(x0, target)
-            round_cpu.append((time.thread_time_ns() - c) * 1e-9)
-            round_steps.append((time.perf_counter_ns() - t) * 1e-9)
-            if (i + 1) % CHUNK == 0:
-                _time_calibration(CAL_UNITS, round_cal, unit)
-        if r > 0:  # round 0 warms caches and lazily built objects
-            steps += round_steps
-            cal += round_cal
-            per_state.append(round_cpu)
-    by_state = [statistics.median(col) for col in zip(*per_state, strict=True)]
-    return statistics.fmean(by_state) / statistics.median(cal)
+def measure_entries(
+    names: list[str], slowdowns: dict[str, Slowdown] | None = None
+) -> dict[str, BaselineEntry]:
+    """The fixed workload of every gate entry, **interleaved** (module docstring, step 2).
+
+    Round r replays, chunk by chunk, ``CHUNK`` states of every entry in turn (the order rotated
+    by r), each chunk followed by calibration units of its entry's tier: a drift of the
+    machine's speed then hits every entry and its calibration alike, which is what makes the
+    cross-normalised check (:func:`relative_ratios`) sharp."""
+    slow = slowdowns or {}
+    entries = [_prepare(n, slow.get(n)) for n in names]
+    with quiet_cpu():
+        for r in range(ROUNDS + 1):
+            for e in entries:
+                e.ctrl.reset()
+            order = entries[r % len(entries) :] + entries[: r % len(entries)]
+            rounds = {e.name: ([], [], []) for e in entries}  # cpu, wall, cal of this round
+            n_states = max(len(e.states) for e in entries)
+            for c0 in range(0, n_states, CHUNK):
+                for e in order:
+                    cpu, wall, cal = rounds[e.name]
+                    for i in range(c0, min(c0 + CHUNK, len(e.states))):
+                        t, c = time.perf_counter_ns(), time.thread_time_ns()
+                        e.ctrl.step(e.states[i], e.targets[i])
+                        cpu.append((time.thread_time_ns() - c) * 1e-9)
+                        wall.append((time.perf_counter_ns() - t) * 1e-9)
+                    _time_calibration(CAL_UNITS, cal, e.unit)
+            if r > 0:  # round 0 warms caches and lazily built objects
+                for e in entries:
+                    cpu, wall, cal = rounds[e.name]
+                    e.per_round.append(cpu)
+                    e.steps += wall
+                    e.cal += cal
+    out = {}
+    for e in entries:
+        by_state = [statistics.median(col) for col in zip(*e.per_round, strict=True)]
+        step_cpu = statistics.fmean(by_state)
+        out[e.name] = BaselineEntry(
+            norm_time_median=step_cpu / statistics.median(e.cal),
+            step_cpu_s=step_cpu,
+            step_median_s=statistics.median(e.steps),
+            calibration_median_s=statistics.median(e.cal),
+            timed_steps=len(e.steps),
+            **e.figures,
+        )
+    return out
+
+
+def relative_ratios(
+    now: dict[str, BaselineEntry], base: dict[str, BaselineEntry]
+) -> dict[str, float]:
+    """Per entry: its step CPU time relative to the geometric mean of the *other* entries,
+    now against the baseline (the cross-normalised check; module docstring, step 4).
+
+    Only entries in both are used, and only when there are at least :data:`MIN_RELATIVE` of
+    them.  Leaving an entry out of its own normaliser makes a slowdown of one controller by F
+    read as exactly F."""
+    common = [n for n in now if n in base]
+    if len(common) < MIN_RELATIVE:
+        return {}
+    log_now = {n: math.log(now[n].step_cpu_s) for n in common}
+    log_base = {n: math.log(base[n].step_cpu_s) for n in common}
+    sum_now, sum_base = sum(log_now.values()), sum(log_base.values())
+    k = len(common) - 1
+    return {
+        n: math.exp(
+            (log_now[n] - (sum_now - log_now[n]) / k) - (log_base[n] - (sum_base - log_base[n]) / k)
+        )
+        for n in common
+    }
 
 
 def _close(a, b) -> bool:
@@ -272,12 +344,24 @@ def _close(a, b) -> bool:
     return abs(a - b) <= ATOL + RTOL * max(abs(a), abs(b))
 
 
-def compare_entry(now: BaselineEntry, base: BaselineEntry, threshold: float) -> list[str]:
-    """Reasons the gate fails for one controller (empty: pass)."""
+def compare_entry(
+    now: BaselineEntry,
+    base: BaselineEntry,
+    threshold: float,
+    relative: float | None = None,
+    relative_threshold: float = DEFAULT_RELATIVE_THRESHOLD,
+) -> list[str]:
+    """Reasons the gate fails for one controller (empty: pass); ``relative`` is its ratio from
+    :func:`relative_ratios` (None: too few entries for the cross-normalised check)."""
     problems = []
     ratio = now.norm_time_median / base.norm_time_median
     if ratio > threshold:
         problems.append(f"norm_time_median {ratio:.2f}× baseline (> {threshold:g}×)")
+    if relative is not None and relative > relative_threshold:
+        problems.append(
+            f"step time relative to the other entries {relative:.2f}× baseline "
+            f"(> {relative_threshold:g}×)"
+        )
     if now.iterations != base.iterations:
         problems.append(f"iterations {now.iterations} != {base.iterations}")
     if not _close(now.closed_loop_cost, base.closed_loop_cost):
@@ -350,6 +434,8 @@ def workload() -> dict[str, Any]:
         "chunk": CHUNK,
         "calibration_units_per_chunk": CAL_UNITS,
         "statistic": "mean over states of the median over rounds / calibration median",
+        "interleaved": "chunks of every entry in turn, order rotated per round",
+        "relative": "step CPU time / geometric mean of the other entries'",
         "rtol": RTOL,
         "atol": ATOL,
     }
@@ -357,7 +443,7 @@ def workload() -> dict[str, Any]:
 
 REBUILD = "rebuild it with `mpc-bench regress --update`"
 #: fields of an entry that must be finite and > 0 (the gate divides by them)
-_POSITIVE = ("norm_time_median", "step_median_s", "calibration_median_s")
+_POSITIVE = ("norm_time_median", "step_cpu_s", "step_median_s", "calibration_median_s")
 
 
 def load_baseline(path: Path) -> Baseline:
@@ -444,6 +530,7 @@ class GateResult:
     base: dict[str, BaselineEntry] | None  #: None when the baseline was (re)written
     problems: dict[str, list[str]]  #: per controller: why it fails (empty: ok)
     elapsed_s: float
+    relative: dict[str, float]  #: per controller: the cross-normalised ratio (if measured)
 
     @property
     def failed(self) -> bool:
@@ -457,18 +544,21 @@ def run_gate(
     *,
     update: bool = False,
     slowdown: dict[str, Slowdown] | None = None,
+    relative_threshold: float = DEFAULT_RELATIVE_THRESHOLD,
 ) -> GateResult:
     """Measure the workload of every controller and compare (or with ``update``, rewrite)."""
     import dataclasses
 
     if not (threshold > 1.0 and math.isfinite(threshold)):
         raise ConfigError(f"--threshold {threshold} must be a finite number > 1")
+    if not (relative_threshold > 1.0 and math.isfinite(relative_threshold)):
+        raise ConfigError(f"--relative-threshold {relative_threshold} must be a finite number > 1")
     base = None if update else load_baseline(baseline)
     if base is not None:
         check_covers(base, names, baseline)  # fail closed before minutes of measuring
     slow = slowdown or {}
     t0 = time.perf_counter()
-    now = {n: measure_controller(n, slow.get(n)) for n in names}
+    now = measure_entries(names, slow)
     elapsed = time.perf_counter() - t0
     if update:
         old: dict[str, BaselineEntry] = {}
@@ -484,14 +574,15 @@ def run_gate(
             "controllers": {n: dataclasses.asdict(e) for n, e in {**old, **now}.items()},
         }
         io.atomic_write_json(baseline, data)
-        return GateResult(now, None, {n: [] for n in now}, elapsed)
+        return GateResult(now, None, {n: [] for n in now}, elapsed, {})
     entries = base.controllers if base is not None else {}
+    rel = relative_ratios(now, entries)
     problems = {}
     for n, e in now.items():
         b = entries.get(n)
         problems[n] = (
             ["no baseline entry (rebuild with `mpc-bench regress --update`)"]
             if b is None
-            else compare_entry(e, b, threshold)
+            else compare_entry(e, b, threshold, rel.get(n), relative_threshold)
         )
-    return GateResult(now, entries, problems, elapsed)
+    return GateResult(now, entries, problems, elapsed, rel)

@@ -23,6 +23,7 @@ from mpc_bench.regress import (
     compare_entry,
     gate_entries,
     parse_slowdown,
+    relative_ratios,
     select,
     split_entry,
 )
@@ -91,6 +92,7 @@ def test_unknown_controller_is_one_line_exit_2(baseline, capsys):
 def test_compare_entry_rules():
     base = BaselineEntry(
         norm_time_median=1.0,
+        step_cpu_s=1e-3,
         step_median_s=1e-3,
         calibration_median_s=1e-3,
         timed_steps=500,
@@ -110,6 +112,27 @@ def test_compare_entry_rules():
     assert compare_entry(dict_(closed_loop_cost=100.01), base, 1.5)
     assert compare_entry(dict_(reach_times_s=(0.5, 1.0)), base, 1.5)
     assert compare_entry(dict_(reach_times_s=(0.501, None)), base, 1.5)
+    # the cross-normalised check: its own threshold, skipped without a ratio
+    assert compare_entry(base, base, 1.5, relative=1.1, relative_threshold=1.15) == []
+    (why,) = compare_entry(base, base, 1.5, relative=1.2, relative_threshold=1.15)
+    assert "relative to the other entries" in why
+
+
+def _cpu(**times):
+    return {n: BaselineEntry(1.0, t, t, 1e-3, 10, 1, 1.0, (), True) for n, t in times.items()}
+
+
+def test_relative_ratios_read_a_single_slowdown_exactly():
+    base = _cpu(a=1e-3, b=2e-4, c=5e-3, d=1e-4)
+    # the machine runs 1.3x slower overall and entry b is 1.25x slower still
+    now = _cpu(a=1.3e-3, b=1.25 * 1.3 * 2e-4, c=1.3 * 5e-3, d=1.3e-4)
+    rel = relative_ratios(now, base)
+    assert rel["b"] == pytest.approx(1.25)
+    for n in "acd":  # the others see b in their normaliser: 1.25^(-1/3)
+        assert rel[n] == pytest.approx(1.25 ** (-1 / 3))
+    # entries in only one of the two are left out; too few in common: no check
+    assert set(relative_ratios({**now, "e": now["a"]}, base)) == set("abcd")
+    assert relative_ratios(_cpu(a=1e-3, b=1e-3), _cpu(a=1e-3, b=1e-3)) == {}
 
 
 def test_parse_slowdown():
@@ -150,3 +173,18 @@ def test_compiled_slowdown_fails_the_gate(tmp_path, monkeypatch, capsys):
     assert main(["regress", "--baseline", str(path), "--controllers", "pmp[c]"]) == 1
     out = capsys.readouterr().out
     assert "FAIL" in out and "norm_time_median" in out
+
+
+@pytest.mark.slow
+def test_cross_normalised_check_catches_one_slowed_entry(tmp_path, monkeypatch, capsys):
+    """Three interleaved entries; pmp made 2x slower (CPU burnt in proportion to its own step)
+    fails the cross-normalised check while the others pass it."""
+    path = tmp_path / "baseline.json"
+    trio = "pmp,sqp-rti,pf"
+    assert main(["regress", "--update", "--baseline", str(path), "--controllers", trio]) == 0
+    monkeypatch.setenv(SLOWDOWN_ENV, "pmp=x2")
+    assert main(["regress", "--baseline", str(path), "--controllers", trio]) == 1
+    out = capsys.readouterr().out
+    lines = {ln.split()[0]: ln for ln in out.splitlines() if ln[:1].isalpha()}
+    assert "relative to the other entries" in lines["pmp"]
+    assert "relative to the other entries" not in lines["pf"]

@@ -10,7 +10,7 @@ from .. import tables
 
 
 def add_arguments(p) -> None:
-    from ..regress import DEFAULT_BASELINE, DEFAULT_THRESHOLD
+    from ..regress import DEFAULT_BASELINE, DEFAULT_RELATIVE_THRESHOLD, DEFAULT_THRESHOLD
 
     p.add_argument(
         "--baseline",
@@ -22,6 +22,13 @@ def add_arguments(p) -> None:
         type=float,
         default=DEFAULT_THRESHOLD,
         help=f"fail when a normalised time exceeds baseline × this (default {DEFAULT_THRESHOLD})",
+    )
+    p.add_argument(
+        "--relative-threshold",
+        type=float,
+        default=DEFAULT_RELATIVE_THRESHOLD,
+        help="fail when a step time relative to the other entries exceeds baseline × this "
+        f"(default {DEFAULT_RELATIVE_THRESHOLD})",
     )
     p.add_argument(
         "--update", action="store_true", help="measure and rewrite the baseline, do not compare"
@@ -43,8 +50,10 @@ def main(args) -> int:
         args.threshold,
         update=args.update,
         slowdown=parse_slowdown(os.environ.get(SLOWDOWN_ENV)),
+        relative_threshold=args.relative_threshold,
     )
-    header = ["controller", "norm time", "baseline", "ratio", "step p50 [ms]", "iterations"]
+    header = ["controller", "norm time", "baseline", "ratio", "relative", "step p50 [ms]"]
+    header += ["iterations"]
     header += ["cl cost", "verdict"]
     rows = []
     for n, e in res.now.items():
@@ -63,6 +72,7 @@ def main(args) -> int:
                 f"{e.norm_time_median:.3f}",
                 bt,
                 ratio,
+                f"{res.relative[n]:.2f}" if n in res.relative else "",
                 f"{e.step_median_s * 1e3:.3f}",
                 str(e.iterations),
                 f"{e.closed_loop_cost:.8g}" if math.isfinite(e.closed_loop_cost) else "nan",
