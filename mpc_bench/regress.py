@@ -279,7 +279,10 @@ def measure_entries(
             for e in entries:
                 e.ctrl.reset()
             order = entries[r % len(entries) :] + entries[: r % len(entries)]
-            rounds = {e.name: ([], [], []) for e in entries}  # cpu, wall, cal of this round
+            # per entry: step CPU, step wall and calibration times of this round [s]
+            rounds: dict[str, tuple[list[float], list[float], list[float]]] = {
+                e.name: ([], [], []) for e in entries
+            }
             n_states = max(len(e.states) for e in entries)
             for c0 in range(0, n_states, CHUNK):
                 for e in order:

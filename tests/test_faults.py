@@ -30,6 +30,7 @@ def one_line(capsys) -> str:
 def _entry(**kw):
     e = {
         "norm_time_median": 10.0,
+        "step_cpu_s": 1e-3,
         "step_median_s": 1e-3,
         "calibration_median_s": 1e-4,
         "timed_steps": 500,
