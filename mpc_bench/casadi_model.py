@@ -208,6 +208,29 @@ class IpoptNLP:
         return shift_horizon(lam, 4) if self.n_g else lam
 
 
+def ipopt_options(
+    tol: float, max_iter: int, warm_start: bool, options: dict[str, Any] | None
+) -> dict[str, Any]:
+    """The ``nlpsol`` options of every IPOPT NLP here: silent, timed, never raising, exact
+    Hessian, :func:`tolerance_options`; ``warm_start`` takes the given duals too; ``options``
+    merged last."""
+    opts: dict[str, Any] = {
+        "print_time": False,
+        "record_time": True,
+        "error_on_fail": False,
+        "show_eval_warnings": False,  # NaN warnings would print; the status records them
+        "ipopt.print_level": 0,
+        "ipopt.sb": "yes",
+        "ipopt.max_iter": int(max_iter),
+        "ipopt.hessian_approximation": "exact",
+        **tolerance_options(tol),
+    }
+    if warm_start:
+        opts["ipopt.warm_start_init_point"] = "yes"
+    opts.update(options or {})
+    return opts
+
+
 def build_ipopt_nlp(
     cfg: ProblemConfig,
     C,
@@ -243,22 +266,136 @@ def build_ipopt_nlp(
             cfg, C, x0, xd, [Um[:, k] for k in range(N)], [Xm[:, k] for k in range(N)]
         )
         w, g = ca.vertcat(Uw, Xw), ca.vertcat(*defects)
-    opts: dict[str, Any] = {
-        "print_time": False,
-        "record_time": True,
-        "error_on_fail": False,
-        "show_eval_warnings": False,  # NaN warnings would print; the status records them
-        "ipopt.print_level": 0,
-        "ipopt.sb": "yes",
-        "ipopt.max_iter": int(max_iter),
-        "ipopt.hessian_approximation": "exact",
-        **tolerance_options(tol),
-    }
-    if warm_start:
-        opts["ipopt.warm_start_init_point"] = "yes"
-    opts.update(options or {})
+    opts = ipopt_options(tol, max_iter, warm_start, options)
     solver = ca.nlpsol(f"ipopt_{shooting}", "ipopt", {"x": w, "p": p, "f": J, "g": g}, opts)
     return IpoptNLP(solver, shooting, N, int(w.numel()), int(g.numel()))
+
+
+# ----------------------------------------------------------------------------- the constrained NLP
+def limits_rows(limits: Limits, x, s):
+    """The 2M rows of stage x (docs/constraints.md): (c(x) + s, c(x) − s), bounded below by
+    −β̇_max and above by β̇_max respectively, so that −β̇_max − s ≤ c_i(x) ≤ β̇_max + s."""
+    c = steer_rate_expr(limits, x)
+    return ca.vertcat(c + s, c - s)
+
+
+def limits_row_bounds(limits: Limits, n_stages: int) -> tuple[np.ndarray, np.ndarray]:
+    """(lbg, ubg) of ``n_stages`` blocks of :func:`limits_rows`."""
+    M, b = limits.M, float(limits.cfg.steer_rate_max)
+    lb = np.r_[np.full(M, -b), np.full(M, -np.inf)]
+    ub = np.r_[np.full(M, np.inf), np.full(M, b)]
+    return np.tile(lb, n_stages), np.tile(ub, n_stages)
+
+
+@dataclass
+class LimitsNLP(IpoptNLP):
+    """The constrained NLP of docs/constraints.md: w = (vec U, [x_1 … x_N], vec S), S (N, M)
+    the slack s_{k,i} of stage k = 1..N (row-major, after the inputs and, in multiple shooting,
+    the states).  g = (the 4N dynamics defects in multiple shooting, then the 2M rows of
+    :func:`limits_rows` of each stage k = 1..N), with the bounds ``lbg``, ``ubg``; the box
+    |u| ≤ u_max and s ≥ 0 are the variable bounds ``lbx``, ``ubx``.
+    """
+
+    M: int
+    lbx: np.ndarray
+    ubx: np.ndarray
+    lbg: np.ndarray
+    ubg: np.ndarray
+
+    @property
+    def _n_state(self) -> int:
+        return 4 * self.N if self.shooting == "multiple" else 0
+
+    def pack(self, U: np.ndarray, X: np.ndarray | None = None, S=None) -> np.ndarray:
+        """w from U (N, 2), the states x_1..x_N (multiple shooting) and the slack S (N, M)
+        (zero when not given)."""
+        head = super().pack(U, X)
+        S = np.zeros(self.N * self.M) if S is None else np.ravel(S)
+        return np.concatenate([head, S])
+
+    def unpack(self, w) -> tuple[np.ndarray, np.ndarray | None]:
+        w = np.asarray(w, dtype=float).ravel()
+        return super().unpack(w[: 2 * self.N + self._n_state])
+
+    def slack(self, w) -> np.ndarray:
+        """S (N, M) from w."""
+        w = np.asarray(w, dtype=float).ravel()
+        return w[2 * self.N + self._n_state :].reshape(self.N, self.M)
+
+    def shift_lam_x(self, lam: np.ndarray) -> np.ndarray:
+        n = 2 * self.N + self._n_state
+        return np.concatenate([super().shift_lam_x(lam[:n]), shift_horizon(lam[n:], self.M)])
+
+    def shift_lam_g(self, lam: np.ndarray) -> np.ndarray:
+        nd = self._n_state  # one defect of 4 rows per stage in multiple shooting
+        head = shift_horizon(lam[:nd], 4) if nd else lam[:0]
+        return np.concatenate([head, shift_horizon(lam[nd:], 2 * self.M)])
+
+
+def build_ipopt_limits_nlp(
+    cfg: ProblemConfig,
+    C,
+    limits: Limits,
+    shooting: str = "multiple",
+    tol: float = 1e-6,
+    *,
+    max_iter: int = 3000,
+    warm_start: bool = True,
+    options: dict[str, Any] | None = None,
+) -> LimitsNLP:
+    """IPOPT on the constrained problem of docs/constraints.md, p = (x_0, ẋ_d): min J(U) +
+    w_s Σ s subject to the 2MN rows −β̇_max − s ≤ c_i(x_k) ≤ β̇_max + s (eq. 4 regularised,
+    :func:`steer_rate_expr`), s ≥ 0 and the box |u_{k,a}| ≤ u_max as variable bounds.
+
+    J and the defects are :func:`build_ipopt_nlp`'s (the same :func:`cost_expr` /
+    :func:`multiple_shooting_terms`); in single shooting x_k is the forward simulation of U
+    (eq. 9).  Options as in :func:`build_ipopt_nlp`.
+    """
+    if shooting not in SHOOTINGS:
+        raise ConfigError(f"shooting = {shooting!r} is unknown; use single or multiple")
+    N, M = cfg.N, limits.M
+    p = ca.SX.sym("p", N_PARAM)
+    x0, xd = p[:4], p[4:]
+    Uw = ca.SX.sym("U", 2 * N)
+    Um = ca.reshape(Uw, 2, N)  # column k is u_k; matches numpy U.ravel() (row-major)
+    Sw = ca.SX.sym("S", N * M)
+    Sm = ca.reshape(Sw, M, N)  # column k-1 is s_k; matches numpy S.ravel() of S (N, M)
+    if shooting == "single":
+        J = cost_expr(cfg, C, x0, xd, Um.T)
+        xs, x = [], x0
+        for k in range(N):
+            x = step_expr(cfg, x, Um[:, k])
+            xs.append(x)
+        w, defects = ca.vertcat(Uw, Sw), []
+    else:
+        Xw = ca.SX.sym("X", 4 * N)
+        Xm = ca.reshape(Xw, 4, N)  # column k is x_{k+1}
+        xs = [Xm[:, k] for k in range(N)]
+        J, defects = multiple_shooting_terms(cfg, C, x0, xd, [Um[:, k] for k in range(N)], xs)
+        w = ca.vertcat(Uw, Xw, Sw)
+    rows = [limits_rows(limits, xs[k], Sm[:, k]) for k in range(N)]
+    g = ca.vertcat(*defects, *rows)
+    f = J + float(limits.cfg.slack_weight) * ca.sum1(Sw)
+    lb_rows, ub_rows = limits_row_bounds(limits, N)
+    n_def = 4 * N if shooting == "multiple" else 0
+    um = float(limits.cfg.u_max)
+    n_x = 4 * N if shooting == "multiple" else 0
+    lbx = np.r_[np.full(2 * N, -um), np.full(n_x, -np.inf), np.zeros(N * M)]
+    ubx = np.r_[np.full(2 * N, um), np.full(n_x, np.inf), np.full(N * M, np.inf)]
+    opts = ipopt_options(tol, max_iter, warm_start, options)
+    solver = ca.nlpsol(f"ipopt_limits_{shooting}", "ipopt", {"x": w, "p": p, "f": f, "g": g}, opts)
+    return LimitsNLP(
+        solver,
+        shooting,
+        N,
+        int(w.numel()),
+        int(g.numel()),
+        M=M,
+        lbx=lbx,
+        ubx=ubx,
+        lbg=np.r_[np.zeros(n_def), lb_rows],
+        ubg=np.r_[np.zeros(n_def), ub_rows],
+    )
 
 
 # ----------------------------------------------------------------------------- jit compilation

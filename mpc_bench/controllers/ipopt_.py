@@ -26,7 +26,15 @@ from typing import Any
 
 import numpy as np
 
-from ..casadi_model import N_PARAM, build_ipopt_nlp, jit_compiler, jit_options, map_status
+from ..casadi_model import (
+    N_PARAM,
+    LimitsNLP,
+    build_ipopt_limits_nlp,
+    build_ipopt_nlp,
+    jit_compiler,
+    jit_options,
+    map_status,
+)
 from ..errors import ConfigError, SolverNotFound
 from .base import Controller, StepResult, shift_plan
 
@@ -54,7 +62,7 @@ class IpoptController(Controller):
         "CasADi nlpsol + IPOPT on the smoothed cost: single/multiple shooting, "
         "primal-dual warm start, tolerance profiles"
     )
-    scopes = ("ipopt", "nlp")
+    scopes = ("ipopt", "nlp", "limits")
 
     def __init__(self, settings: dict[str, Any], robot, *, options: dict[str, Any] | None = None):
         """``options``: extra ``nlpsol`` options merged over the defaults (experiments, tests)."""
@@ -71,6 +79,21 @@ class IpoptController(Controller):
 
     def _build(self) -> None:
         self._read_settings()
+        if self.limits is not None:
+            # the constrained variant (docs/constraints.md): slack, 2MN rate rows, the box
+            self._build_with(
+                build_ipopt_limits_nlp(
+                    self.cfg,
+                    self.eval_problem.C,
+                    self.limits,
+                    self.shooting,
+                    self.tol,
+                    max_iter=MAX_ITER,
+                    warm_start=True,
+                    options=self._extra_options,
+                )
+            )
+            return
         self._build_with(
             build_ipopt_nlp(
                 self.cfg,
@@ -88,6 +111,12 @@ class IpoptController(Controller):
         self.nlp = nlp
         self._solver = self.nlp.solver
         self._zeros_g = np.zeros(self.nlp.n_g)
+        #: bounds of the constrained NLP (rows and variables), None for the plain one
+        self._bounds: dict[str, np.ndarray] | None = (
+            {"lbx": nlp.lbx, "ubx": nlp.ubx, "lbg": nlp.lbg, "ubg": nlp.ubg}
+            if isinstance(nlp, LimitsNLP)
+            else None
+        )
         self._p = np.empty(N_PARAM)
 
     def _reset(self) -> None:
@@ -97,9 +126,17 @@ class IpoptController(Controller):
         self._X: np.ndarray | None = None
         self._lam_x = np.zeros(self.nlp.n_w)
         self._lam_g = np.zeros(self.nlp.n_g)
+        #: slack S (N, M) of the previous plan (constrained variant)
+        self._S: np.ndarray | None = None
 
     def _warm_states(self, x0, U_warm) -> np.ndarray:
         return warm_states(self.eval_problem, self._X, x0, U_warm)
+
+    def _warm_slack(self, x0, U_warm) -> np.ndarray:
+        """Slack start: the excess of the warm start's own rates (the slack optimal for it,
+        docs/constraints.md), so that a start beyond the limit begins feasible."""
+        assert self.limits is not None
+        return self.limits.excess(self.limits.rates_of_plan(x0, U_warm))
 
     def _solve(self, x0, target, xdot_d) -> StepResult:
         nlp = self.nlp
@@ -112,7 +149,10 @@ class IpoptController(Controller):
             "p": self._p,
             "lam_x0": nlp.shift_lam_x(self._lam_x),
         }
-        if nlp.n_g:
+        if self._bounds is not None:
+            args.update(self._bounds, lam_g0=nlp.shift_lam_g(self._lam_g))
+            args["x0"] = nlp.pack(U_warm, X_warm, self._warm_slack(x0, U_warm))
+        elif nlp.n_g:
             args.update(lbg=self._zeros_g, ubg=self._zeros_g, lam_g0=nlp.shift_lam_g(self._lam_g))
         raw, iters, t_solver, sol = "unknown", 0, math.nan, None
         if not (np.isfinite(x0).all() and np.isfinite(xdot_d).all()):
@@ -135,13 +175,23 @@ class IpoptController(Controller):
             lam_g = np.asarray(sol["lam_g"], dtype=float).ravel()
             if not (np.isfinite(w).all() and np.isfinite(lam_x).all() and np.isfinite(lam_g).all()):
                 status, U = "failed", None
-        info = {"solver_status": raw, "shooting": nlp.shooting, "tol": self.tol_profile}
+        info: dict[str, Any] = {
+            "solver_status": raw,
+            "shooting": nlp.shooting,
+            "tol": self.tol_profile,
+        }
+        if U is not None and isinstance(nlp, LimitsNLP):
+            # the slack the plan pays for (docs/constraints.md); IPOPT may leave it a hair
+            # below its bound 0, so it is clipped
+            self._S = np.maximum(nlp.slack(w), 0.0)
+            info["slack_sum"] = float(self._S.sum())
         if U is None:
             # Defined fallback (docs/faults.md): the shifted previous plan, duals forgotten.
             U = U_warm
             self._X = None
             self._lam_x = np.zeros(nlp.n_w)
             self._lam_g = np.zeros(nlp.n_g)
+            self._S = None
             info["fallback"] = "shifted previous plan"
         else:
             self._X = X
@@ -195,6 +245,11 @@ class IpoptJitController(IpoptController):
             np.asarray(self.eval_problem.C, dtype=float).tobytes(),
             self.shooting,
             self.tol_profile,
+            # the constrained NLP also depends on the limits and on the wheel positions
+            repr(self.limits_cfg),
+            None
+            if self.limits is None
+            else (self.limits.x_over_d.tobytes(), self.limits.y_over_d.tobytes()),
             repr(sorted(self._extra_options.items())),
             compiler,
             JIT_FLAGS,
