@@ -532,3 +532,103 @@ def build_fatrop_nlp(
     }
     solver = ca.nlpsol("fatrop_stage", "fatrop", prob, opts)
     return StageNLP(solver, cfg.N, int(prob["x"].numel()), int(prob["g"].numel()))
+
+
+@dataclass
+class StageLimitsNLP:
+    """The constrained NLP of docs/constraints.md in fatrop's stage order.
+
+    Decision w = (u_0, x_1, s_1, u_1, x_2, s_2, …, u_{N-1}, x_N, s_N): row k of
+    ``w.reshape(N, 6 + M)`` is (u_k, x_{k+1}, s_{k+1}).  g is, stage by stage, the defect
+    x_{k+1} − f(x_k, u_k) (4 equalities), then the path constraints of stage k: the 2M rows of
+    :func:`limits_rows` on (x_k, s_k) and s_k ≥ 0 (from k = 1), and the box on u_k; after the
+    last defect the rows of stage N.  fatrop's structure detection then reads stage k's
+    controls as (s_k, u_k) and accepts the rows (each depends on its stage only); another
+    order (all path constraints last, or a stage's rows before its defect) is refused by the
+    interface ("structure of A does not correspond").  Box and s ≥ 0 are rows, not variable
+    bounds, as fatrop takes inequalities through g.
+    """
+
+    solver: ca.Function
+    N: int
+    M: int
+    n_w: int
+    n_g: int
+    lbg: np.ndarray
+    ubg: np.ndarray
+
+    def pack(self, U: np.ndarray, X: np.ndarray, S: np.ndarray) -> np.ndarray:
+        """w from U (N, 2), the states x_1..x_N (N, 4) and the slack S (N, M)."""
+        parts = [np.asarray(a, dtype=float) for a in (U, X, S)]
+        return np.concatenate(parts, 1).ravel()
+
+    def unpack(self, w) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(U (N, 2), states x_1..x_N (N, 4), slack S (N, M)) from w."""
+        rows = np.asarray(w, dtype=float).reshape(self.N, 6 + self.M)
+        return rows[:, :2].copy(), rows[:, 2:6].copy(), rows[:, 6:].copy()
+
+
+def build_fatrop_limits_nlp(
+    cfg: ProblemConfig,
+    C,
+    limits: Limits,
+    tol: float = 1e-6,
+    *,
+    max_iter: int = 3000,
+    options: dict[str, Any] | None = None,
+) -> StageLimitsNLP:
+    """fatrop on the constrained problem of docs/constraints.md, in :class:`StageLimitsNLP`'s
+    layout; cost and defects are :func:`multiple_shooting_terms`' (those of
+    :func:`build_fatrop_nlp`), plus w_s Σ s.  Options as in :func:`build_fatrop_nlp`."""
+    tol = float(tol)
+    if not (tol > 0 and math.isfinite(tol)):
+        raise ConfigError(f"fatrop tolerance {tol!r} must be a finite number > 0")
+    N, M = cfg.N, limits.M
+    p = ca.SX.sym("p", N_PARAM)
+    us = [ca.SX.sym(f"u_{k}", 2) for k in range(N)]
+    xs = [ca.SX.sym(f"x_{k + 1}", 4) for k in range(N)]
+    ss = [ca.SX.sym(f"s_{k + 1}", M) for k in range(N)]
+    J, defects = multiple_shooting_terms(cfg, C, p[:4], p[4:], us, xs)
+    J += float(limits.cfg.slack_weight) * sum(ca.sum1(s) for s in ss)
+    lo_rows, hi_rows = limits_row_bounds(limits, 1)
+    um = float(limits.cfg.u_max)
+    g: list[Any] = []
+    lb: list[np.ndarray] = []
+    ub: list[np.ndarray] = []
+    eq: list[bool] = []
+
+    def add(expr, lo, hi, equality=False):
+        g.append(expr)
+        lb.append(np.asarray(lo, dtype=float))
+        ub.append(np.asarray(hi, dtype=float))
+        eq.extend([equality] * int(expr.numel()))
+
+    def stage_rows(k):  # the rows of x_k and s_k, k = 1..N (index k - 1)
+        add(limits_rows(limits, xs[k - 1], ss[k - 1]), lo_rows, hi_rows)
+        add(ss[k - 1], np.zeros(M), np.full(M, np.inf))
+
+    for k in range(N):
+        add(defects[k], np.zeros(4), np.zeros(4), equality=True)
+        if k > 0:
+            stage_rows(k)
+        add(us[k], np.full(2, -um), np.full(2, um))
+    stage_rows(N)
+    w = ca.vertcat(*[v for trip in zip(us, xs, ss, strict=True) for v in trip])
+    prob = {"x": w, "p": p, "f": J, "g": ca.vertcat(*g)}
+    extra = dict(options or {})
+    fatrop_opts = {"print_level": 0, "tol": tol, "max_iter": int(max_iter)}
+    fatrop_opts.update(extra.pop("fatrop", {}))
+    opts: dict[str, Any] = {
+        "structure_detection": "auto",
+        "equality": eq,
+        "print_time": False,
+        "record_time": True,
+        "error_on_fail": False,
+        "show_eval_warnings": False,
+        "fatrop": fatrop_opts,
+        **extra,
+    }
+    solver = ca.nlpsol("fatrop_limits", "fatrop", prob, opts)
+    return StageLimitsNLP(
+        solver, N, M, int(w.numel()), int(prob["g"].numel()), np.concatenate(lb), np.concatenate(ub)
+    )

@@ -29,7 +29,13 @@ from typing import Any
 
 import numpy as np
 
-from ..casadi_model import N_PARAM, build_fatrop_nlp, map_fatrop_status
+from ..casadi_model import (
+    N_PARAM,
+    StageLimitsNLP,
+    build_fatrop_limits_nlp,
+    build_fatrop_nlp,
+    map_fatrop_status,
+)
 from ..errors import ConfigError
 from .base import Controller, StepResult, shift_plan
 from .ipopt_ import MAX_ITER, TOL_PROFILES, warm_states
@@ -41,7 +47,7 @@ class FatropController(Controller):
         "CasADi nlpsol + fatrop on the smoothed cost: stage-ordered multiple shooting, "
         "structure detection, primal warm start"
     )
-    scopes = ("nlp",)
+    scopes = ("nlp", "limits")
 
     def __init__(self, settings: dict[str, Any], robot, *, options: dict[str, Any] | None = None):
         """``options``: extra ``nlpsol`` options (a ``"fatrop"`` dict is merged into fatrop's)."""
@@ -54,6 +60,9 @@ class FatropController(Controller):
             raise ConfigError(f"setting tol = {profile!r} is not one of: {', '.join(TOL_PROFILES)}")
         self.tol_profile = profile
         self.tol = TOL_PROFILES[profile]
+        if self.limits is not None:
+            self._build_limits()
+            return
         self.nlp = build_fatrop_nlp(
             self.cfg, self.eval_problem.C, self.tol, max_iter=MAX_ITER, options=self._extra_options
         )
@@ -65,8 +74,12 @@ class FatropController(Controller):
         self._U = np.zeros((self.cfg.N, 2))
         #: states x_1..x_N of the previous plan
         self._X: np.ndarray | None = None
+        #: slack S (N, M) of the previous plan (constrained variant)
+        self._S: np.ndarray | None = None
 
     def _solve(self, x0, target, xdot_d) -> StepResult:
+        if self.limits is not None:
+            return self._solve_limits(x0, xdot_d)
         nlp = self.nlp
         U_warm = shift_plan(self._U)
         X_warm = warm_states(self.eval_problem, self._X, x0, U_warm)
@@ -104,5 +117,74 @@ class FatropController(Controller):
             info["fallback"] = "shifted previous plan"
         else:
             self._X = X
+        self._U = U
+        return self.plan_result(x0, xdot_d, U, status, iters, solver_time_s=t_solver, info=info)
+
+    # ------------------------------------------------------------ the constrained variant
+    # Kept apart from the plain path above (docs/constraints.md): the plain NLP and its
+    # step are untouched, the constrained one has its own layout (StageLimitsNLP).
+    def _build_limits(self) -> None:
+        assert self.limits is not None
+        self.nlp_limits = build_fatrop_limits_nlp(
+            self.cfg,
+            self.eval_problem.C,
+            self.limits,
+            self.tol,
+            max_iter=MAX_ITER,
+            options=self._extra_options,
+        )
+        self._p = np.empty(N_PARAM)
+
+    def _solve_limits(self, x0, xdot_d) -> StepResult:
+        """One step on the constrained NLP: the plain step's warm start (shifted plan and
+        states) plus the shifted slack, or the warm start's own excess (the slack optimal
+        for it) when there is none; the same status rules and fallback."""
+        limits = self.limits
+        assert limits is not None
+        nlp: StageLimitsNLP = self.nlp_limits
+        U_warm = shift_plan(self._U)
+        X_warm = warm_states(self.eval_problem, self._X, x0, U_warm)
+        S_warm = limits.excess(limits.rates(X_warm)) if self._S is None else shift_plan(self._S)
+        self._p[:4] = x0
+        self._p[4:] = xdot_d
+        raw: Any = "unknown"
+        iters, t_solver, t_fatrop, sol = 0, math.nan, math.nan, None
+        if not (np.isfinite(x0).all() and np.isfinite(xdot_d).all()):
+            raw = "not solved: non-finite x0 or xdot_d"
+        else:
+            try:
+                sol = nlp.solver(
+                    x0=nlp.pack(U_warm, X_warm, S_warm), p=self._p, lbg=nlp.lbg, ubg=nlp.ubg
+                )
+                stats = nlp.solver.stats()
+                raw = stats.get("return_status", "unknown")
+                iters = int(stats.get("iter_count", 0))
+                t_solver = float(stats.get("t_wall_total", math.nan))
+                t_fatrop = float(stats.get("fatrop", {}).get("time_total", math.nan))
+            except Exception as exc:  # a solver failure is a recorded step
+                raw = f"exception: {type(exc).__name__}: {exc}"
+        status = map_fatrop_status(raw)
+        U = X = S = None
+        if sol is not None and status != "failed":
+            w = np.asarray(sol["x"], dtype=float).ravel()
+            if np.isfinite(w).all():
+                U, X, S = nlp.unpack(w)
+                # an interior point ends a hair outside its bounds: the plan is put back in
+                # the box it is defined on, the slack on s >= 0
+                U, S = limits.project_box(U), np.maximum(S, 0.0)
+            else:
+                status = "failed"
+        info: dict[str, Any] = {
+            "solver_status": str(raw),
+            "tol": self.tol_profile,
+            "fatrop_time_s": t_fatrop,
+        }
+        if U is None:
+            U = U_warm
+            self._X = self._S = None
+            info["fallback"] = "shifted previous plan"
+        else:
+            self._X, self._S = X, S
+            info["slack_sum"] = float(S.sum())
         self._U = U
         return self.plan_result(x0, xdot_d, U, status, iters, solver_time_s=t_solver, info=info)

@@ -181,8 +181,10 @@ class IpoptController(Controller):
             "tol": self.tol_profile,
         }
         if U is not None and isinstance(nlp, LimitsNLP):
-            # the slack the plan pays for (docs/constraints.md); IPOPT may leave it a hair
-            # below its bound 0, so it is clipped
+            assert self.limits is not None
+            # IPOPT relaxes its bounds by 1e-8 (bound_relax_factor): the plan is put back in
+            # the box it is defined on, the slack on s >= 0 (docs/constraints.md)
+            U = self.limits.project_box(U)
             self._S = np.maximum(nlp.slack(w), 0.0)
             info["slack_sum"] = float(self._S.sum())
         if U is None:
