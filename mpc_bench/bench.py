@@ -70,12 +70,50 @@ class BenchOutcome:
         return sum(c.status == "cancelled" for c in self.cells)
 
 
+#: Named configs of the constrained variant (docs/constraints.md), asked for by name alone
+#: (``--config limits``): the three ways to keep the wheels in their limits
+NAMED_CONFIGS: dict[str, dict[str, Any]] = {
+    "potentials": {},  #: potentials only: the paper's problem (the default one)
+    "limits": {"constraints": "limits"},  #: both: the potentials plus the limits
+    "limits-nopot": {"constraints": "limits", "mu": 0.0},  #: the limits only, no potentials
+}
+
+#: Groups of named configs, asked for by one name (``--config variant``)
+CONFIG_GROUPS: dict[str, tuple[str, ...]] = {"variant": ("potentials", "limits", "limits-nopot")}
+
+
+def parse_configs(texts) -> tuple[tuple[str, dict[str, Any]], ...]:
+    """Every ``--config``: a group name (:data:`CONFIG_GROUPS`) stands for its configs."""
+    out: list[tuple[str, dict[str, Any]]] = []
+    for text in texts:
+        group = CONFIG_GROUPS.get(text.strip())
+        out += [parse_config(n) for n in group] if group else [parse_config(text)]
+    return tuple(out)
+
+
+def runs_config(controller: str, settings: dict[str, Any]) -> bool:
+    """Whether ``controller`` runs a config with these (resolved) settings: a config of the
+    constrained variant only by the controllers that solve it (the "limits" scope), so that
+    asking the bench for the variant does not fill it with failed cells."""
+    if settings.get("constraints", "none") == "none":
+        return True
+    from .controllers import get_controller
+
+    try:
+        return "limits" in get_controller(controller).scopes
+    except Exception:  # unknown/unavailable: one cell, which then fails and is recorded
+        return True
+
+
 def parse_config(text: str) -> tuple[str, dict[str, Any]]:
-    """``"fast=K=0.1,N=8"`` -> ("fast", {"K": 0.1, "N": 8}); ``"default"`` -> ("default", {})."""
+    """``"fast=K=0.1,N=8"`` -> ("fast", {"K": 0.1, "N": 8}); ``"default"`` -> ("default", {});
+    a bare name of :data:`NAMED_CONFIGS` (``"limits"``) -> that config."""
     from .settings import parse_assignments
 
     name, _, rest = text.partition("=")
     name = name.strip()
+    if not rest.strip() and name in NAMED_CONFIGS:
+        return name, dict(NAMED_CONFIGS[name])
     if not name or not name.replace("-", "").replace("_", "").isalnum():
         raise ConfigError(
             f"--config {text!r}: the name must be letters, digits, - or _, "
@@ -175,6 +213,8 @@ def build_matrix(spec: BenchSpec) -> list[Cell]:
                     tier = {} if backend == "numpy" else {"backend": backend}
                     overrides = {**spec.common, **ov, **tier}
                     settings = run_settings(sc, overrides)
+                    if not runs_config(ctrl, settings):
+                        continue
                     cells.append(
                         Cell(
                             sc.name,

@@ -244,8 +244,10 @@ class PlantStats:
     (docs/metrics.md, "Tracking").
     """
 
-    def __init__(self, scenario, problem: Problem):
+    def __init__(self, scenario, problem: Problem, *, steer_rate_max: float = math.inf):
         self.scenario, self.problem = scenario, problem
+        #: β̇_max of the excess metrics (docs/constraints.md); inf: no excess is measured
+        self.steer_rate_max = float(steer_rate_max)
         self.dtp = 1e-3
         self.hold = _hold_samples(self.dtp)
         sps = scenario.setpoints
@@ -256,6 +258,8 @@ class PlantStats:
         self.n_wheel = 0  # plant samples x wheels
         self.peak = dict.fromkeys(("bd_cmd", "bd_act", "motor", "resid"), -math.inf)
         self.sq = dict.fromkeys(("bd_cmd", "bd_act", "resid"), 0.0)
+        #: Σ over samples and wheels of max(0, |β̇| − β̇_max)², commanded and actual
+        self.sq_excess = dict.fromkeys(("bd_cmd", "bd_act"), 0.0)
         self.r_min = math.inf
         self.n_inside_r0 = 0
         self.n_at_limit = 0
@@ -343,6 +347,9 @@ class PlantStats:
         self.sq["bd_cmd"] += float(np.sum(bd_cmd**2))
         self.sq["bd_act"] += float(np.sum(bd_act**2))
         self.sq["resid"] += float(np.sum(residual**2))
+        lim = self.steer_rate_max
+        self.sq_excess["bd_cmd"] += float(np.sum(np.maximum(bd_cmd - lim, 0.0) ** 2))
+        self.sq_excess["bd_act"] += float(np.sum(np.maximum(bd_act - lim, 0.0) ** 2))
         self.n_at_limit += int(at_limit.any(axis=1).sum())
         self.finite = bool(self.finite and np.isfinite(actual).all() and np.isfinite(cmd).all())
         moving = actual[:, 0] >= RHO_HOLD
@@ -418,6 +425,18 @@ class PlantStats:
         n = self.n_wheel if key in ("bd_cmd", "bd_act") else self.n
         return float(np.sqrt(self.sq[key] / n)) if n else math.nan
 
+    def excess_max(self, key: str) -> float:
+        """Largest max(0, |β̇| − β̇_max) over samples and wheels ("bd_cmd" | "bd_act")."""
+        self.finish()
+        pk = self.peak[key]
+        return max(pk - self.steer_rate_max, 0.0) if self.n_wheel else math.nan
+
+    def excess_rms(self, key: str) -> float:
+        """RMS of max(0, |β̇| − β̇_max) over samples and wheels ("bd_cmd" | "bd_act")."""
+        self.finish()
+        n = self.n_wheel
+        return float(np.sqrt(self.sq_excess[key] / n)) if n else math.nan
+
     def track_rms(self, key: str) -> float:
         self.finish()
         n = self.t_n[key]
@@ -437,8 +456,11 @@ class StepStats:
     :func:`mpc_bench.metrics.closed_loop_metrics` sums the whole arrays: the numbers do not
     depend on the chunk size.  Sign changes and finiteness are exact running counts."""
 
-    def __init__(self, problem) -> None:
+    def __init__(self, problem, *, steer_rate_max: float = math.inf) -> None:
         self.problem = problem
+        self.steer_rate_max = float(steer_rate_max)
+        #: control steps whose peak commanded steering rate exceeds β̇_max
+        self.steps_over_limit = 0
         self._stage: list[np.ndarray] = []
         self._du_sq: list[np.ndarray] = []
         self._u_last: np.ndarray | None = None
@@ -462,6 +484,8 @@ class StepStats:
             self._du_sq.append((du**2).sum(1))
         self._u_last = u[-1:].copy()
         self.u_finite = self.u_finite and bool(np.isfinite(u).all())
+        if "steer_peak_cmd" in block:
+            self.steps_over_limit += int((block["steer_peak_cmd"] > self.steer_rate_max).sum())
         for j in range(2):
             v = x0[:, 2 + j]
             sg = np.where(v > DEADBAND, 1, np.where(v < -DEADBAND, -1, 0))
@@ -533,19 +557,27 @@ def closed_loop_metrics(
         return _closed_loop_metrics(trace, scenario, problem, steer_rate_max)
 
 
-def plant_stats(trace, scenario, problem: Problem) -> PlantStats:
-    """The running plant reductions of ``trace`` for this scenario and problem: the ones the
-    simulator made, or (another problem, a hand-made trace) recomputed period by period from
-    the recorded plant arrays, in the same order as the simulator."""
+def plant_stats(
+    trace, scenario, problem: Problem, *, steer_rate_max: float = math.inf
+) -> PlantStats:
+    """The running plant reductions of ``trace`` for this scenario, problem and steering-rate
+    limit (of the excess metrics): the ones the simulator made, or (another problem, a
+    hand-made trace) recomputed period by period from the recorded plant arrays, in the same
+    order as the simulator."""
     st = getattr(trace, "stats", None)
-    if st is not None and st.problem is problem and st.scenario is scenario:
+    if (
+        st is not None
+        and st.problem is problem
+        and st.scenario is scenario
+        and st.steer_rate_max == float(steer_rate_max)
+    ):
         return st
     if getattr(trace, "tp", None) is None:
         raise ValueError(
             "the trace keeps no plant samples and its reductions are of another scenario or "
             "problem; simulate with record_plant=True"
         )
-    st = PlantStats(scenario, problem)
+    st = PlantStats(scenario, problem, steer_rate_max=steer_rate_max)
     if trace.tp.size > 1:
         st.begin(trace.tp[1] - trace.tp[0])
     S = trace.t.size
@@ -575,7 +607,7 @@ class _SetPointLike:
 
 
 def _closed_loop_metrics(trace, scenario, problem: Problem, steer_rate_max) -> dict[str, Any]:
-    st = plant_stats(trace, scenario, problem).finish()
+    st = plant_stats(trace, scenario, problem, steer_rate_max=steer_rate_max).finish()
     rts = st.reach_times()
     statuses = trace.status
     diverged = statuses.count("diverged")
@@ -584,9 +616,13 @@ def _closed_loop_metrics(trace, scenario, problem: Problem, steer_rate_max) -> d
     # changes: reduced chunk by chunk by the simulator (a streamed run keeps no whole x0/u),
     # else (another problem, a hand-made trace) from the whole arrays, the same way
     ss = getattr(trace, "step_stats", None)
-    if ss is None or ss.problem is not problem:
-        ss = StepStats(problem)
-        ss.add({"u": trace.u, "x0": trace.x0, "xdot_d": trace.xdot_d})
+    if ss is None or ss.problem is not problem or ss.steer_rate_max != float(steer_rate_max):
+        ss = StepStats(problem, steer_rate_max=steer_rate_max)
+        block = {"u": trace.u, "x0": trace.x0, "xdot_d": trace.xdot_d}
+        peak = getattr(trace, "steer_peak_cmd", None)
+        if peak is not None and len(peak) == len(trace.u):
+            block["steer_peak_cmd"] = peak
+        ss.add(block)
     stage, du_sq = ss.stage_cost(), ss.du_sq()
     finite = bool(st.finite and ss.u_finite)
     dt = float(trace.t[1] - trace.t[0]) if trace.t.size > 1 else math.nan
@@ -612,6 +648,12 @@ def _closed_loop_metrics(trace, scenario, problem: Problem, steer_rate_max) -> d
         "steer_rate_rms_actual": st.rms("bd_act"),
         "drive_rate_peak_actual": st.peak["motor"],
         "time_at_limit_s": float(st.n_at_limit * st.dtp),
+        **violation_metrics(trace),
+        "cmd_excess_max": st.excess_max("bd_cmd"),
+        "cmd_excess_rms": st.excess_rms("bd_cmd"),
+        "cmd_over_limit_steps": int(ss.steps_over_limit),
+        "actual_excess_max": st.excess_max("bd_act"),
+        "actual_excess_rms": st.excess_rms("bd_act"),
         "fighting_residual_max": st.peak["resid"],
         "fighting_residual_rms": st.rms("resid"),
         "sign_changes_dphi": ss.sign_changes[0],
@@ -633,6 +675,31 @@ def _closed_loop_metrics(trace, scenario, problem: Problem, steer_rate_max) -> d
         "reached": reached,
         "safe": safe,
         "success": bool(finite and diverged == 0 and failed == 0 and reached and safe),
+    }
+
+
+def violation_metrics(trace) -> dict[str, float]:
+    """The plans' violation of the limits over a run (docs/constraints.md), from the per-step
+    columns of the trace (:class:`mpc_bench.constraints.Violation` of each step's plan): the
+    largest and the RMS rate excess (every plan has the same M·N rows, so the RMS of the
+    per-step RMS is the RMS over every row of every plan), the largest box excess, and the
+    largest and the mean slack Σ excess.  NaN without a plan (``pf``)."""
+
+    def col(name):
+        v = getattr(trace, name, None)
+        v = np.zeros(0) if v is None else np.asarray(v, dtype=float)
+        return v[np.isfinite(v)]
+
+    rate_max, rate_rms, box, slack = (
+        col(n) for n in ("viol_rate_max", "viol_rate_rms", "viol_box_max", "slack_sum")
+    )
+    nan = math.nan
+    return {
+        "plan_excess_max": float(rate_max.max()) if rate_max.size else nan,
+        "plan_excess_rms": float(np.sqrt(np.mean(rate_rms**2))) if rate_rms.size else nan,
+        "plan_box_excess_max": float(box.max()) if box.size else nan,
+        "plan_slack_max": float(slack.max()) if slack.size else nan,
+        "plan_slack_mean": float(slack.mean()) if slack.size else nan,
     }
 
 
@@ -677,7 +744,10 @@ def compute_gaps(trace, controller, every: int, reference=None) -> Gaps | None:
 
     if trace.U is None or every <= 0:
         return None
-    ref = reference or ReferenceSolver(controller.cfg, controller.robot.singular_points())
+    limits = getattr(controller, "limits", None)  # the constrained variant: gaps on Φ
+    ref = reference or ReferenceSolver(
+        controller.cfg, controller.robot.singular_points(), limits=limits
+    )
     steps = np.arange(0, trace.t.size, every)  # t is whole in either path
     J_star = np.full(steps.size, np.nan)
     g_abs, g_rel = np.full(steps.size, np.nan), np.full(steps.size, np.nan)
@@ -692,7 +762,11 @@ def compute_gaps(trace, controller, every: int, reference=None) -> Gaps | None:
         if res.status != "ok":  # no start converged: no trustworthy J* at this step
             unsolved += 1
             continue
-        J = controller.eval_problem.cost(x0, xdot_d, U, "smoothed")
+        J = (
+            controller.eval_problem.cost(x0, xdot_d, U, "smoothed")
+            if limits is None
+            else limits.merit(x0, xdot_d, U)
+        )
         J_star[n] = res.J_star
         g_abs[n], g_rel[n] = gap(J, res.J_star)
         fails += bool(reference_failed(J, res.J_star))

@@ -115,6 +115,36 @@ class RunMetrics:
         "rad/s", "peak actual drive-motor rate (with the steering compensation)"
     )
     time_at_limit_s: float = metric("s", "time with some wheel module at a rate/accel limit")
+    # ---- the robot's limits (docs/constraints.md), measured on every run; defaults: records
+    # written before them still read (as nan)
+    plan_excess_max: float = metric(
+        "rad/s", "largest excess of a plan's steering rate over the limit", default=math.nan
+    )
+    plan_excess_rms: float = metric(
+        "rad/s", "RMS of that excess over every stage and wheel of every plan", default=math.nan
+    )
+    plan_box_excess_max: float = metric(
+        "rad/s^2", "largest excess of a plan's input over the box u_max", default=math.nan
+    )
+    plan_slack_max: float = metric(
+        "rad/s", "largest slack (summed excess) of a plan", default=math.nan
+    )
+    plan_slack_mean: float = metric("rad/s", "mean slack of the plans", default=math.nan)
+    cmd_excess_max: float = metric(
+        "rad/s", "largest excess of the commanded steering rate over the limit", default=math.nan
+    )
+    cmd_excess_rms: float = metric(
+        "rad/s", "RMS of that excess over every plant sample and wheel", default=math.nan
+    )
+    cmd_over_limit_steps: int = metric(
+        "count", "control steps whose commanded steering rate exceeds the limit", default=-1
+    )
+    actual_excess_max: float = metric(
+        "rad/s", "largest excess of the modules' actual steering rate", default=math.nan
+    )
+    actual_excess_rms: float = metric(
+        "rad/s", "RMS of the actual excess over every sample and wheel", default=math.nan
+    )
     fighting_residual_max: float = metric("m/s", "largest forward-kinematics residual (eq. 1)")
     fighting_residual_rms: float = metric("m/s", "RMS forward-kinematics residual")
     sign_changes_dphi: int = metric("count", "sign changes of the phi rate (deadband 0.05 rad/s)")

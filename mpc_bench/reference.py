@@ -11,6 +11,12 @@ The gap of a controller's plan with cost J is ``J - J*`` (absolute) and
 ``(J - J*) / max(|J*|, 1e-9)`` (relative).  A gap below ``-1e-9·|J*|`` means the controller found a
 lower cost than the reference: the *reference* failed there, and :func:`reference_failed` says
 so, so that the metrics report it instead of clipping the gap to zero.
+
+Under ``constraints = limits`` (docs/constraints.md) the reference solves the constrained NLP
+(:func:`mpc_bench.casadi_model.build_ipopt_limits_nlp`, single shooting: decision U and the
+slack) and scores every candidate on the constrained cost Φ(U) = J(U) + w_s Σ excess
+(:meth:`mpc_bench.constraints.Limits.merit`); J* is then Φ*, the lowest Φ found, and every
+gap of the variant is measured on Φ.  Starts are put into the box first (the NLP's domain).
 """
 
 from __future__ import annotations
@@ -20,7 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .casadi_model import build_ipopt_nlp, map_status
+from .casadi_model import build_ipopt_limits_nlp, build_ipopt_nlp, map_status
+from .constraints import Limits
 from .problem import Problem, ProblemConfig, shift_horizon
 
 #: IPOPT tolerance of the reference solves.
@@ -66,13 +73,24 @@ class ReferenceSolver:
         tol: float = REFERENCE_TOL,
         shooting: str = "single",
         max_iter: int = 3000,
+        limits: Limits | None = None,
     ):
         self.cfg = cfg if cfg.potential == "smoothed" else cfg.replace(potential="smoothed")
         self.problem = Problem(self.cfg, singular_points)
         self.tol = tol
-        self.nlp = build_ipopt_nlp(
-            self.cfg, self.problem.C, shooting, tol, max_iter=max_iter, warm_start=False
-        )
+        #: the constrained variant's constraints (None: the plain problem, unchanged)
+        self.limits = limits
+        if limits is None:
+            self.nlp = build_ipopt_nlp(
+                self.cfg, self.problem.C, shooting, tol, max_iter=max_iter, warm_start=False
+            )
+            self._bounds = None
+        else:
+            self.nlp = build_ipopt_limits_nlp(
+                self.cfg, self.problem.C, limits, shooting, tol, max_iter=max_iter, warm_start=False
+            )
+            nlp = self.nlp
+            self._bounds = {"lbx": nlp.lbx, "ubx": nlp.ubx, "lbg": nlp.lbg, "ubg": nlp.ubg}
         self._zeros_g = np.zeros(self.nlp.n_g)
         self._zero_U = np.zeros((self.cfg.N, 2))
         self._prev: np.ndarray | None = None
@@ -81,8 +99,14 @@ class ReferenceSolver:
         """Forget the previous reference (start of a run)."""
         self._prev = None
 
+    def score(self, x0, xdot_d, U) -> float:
+        """The cost every gap is measured on: the smoothed J(U), or Φ(U) under limits."""
+        if self.limits is None:
+            return self.problem.cost(x0, xdot_d, U, "smoothed")
+        return self.limits.merit(x0, xdot_d, U)
+
     def solve_from(self, x0, xdot_d, U0) -> tuple[float, np.ndarray | None, str]:
-        """One IPOPT solve from the start U0 (N, 2): (smoothed cost, U or None, status).
+        """One IPOPT solve from the start U0 (N, 2): (:meth:`score`, U or None, status).
 
         Never raises: an exception inside CasADi or a non-finite iterate is status "failed".
         """
@@ -90,9 +114,15 @@ class ReferenceSolver:
         xdot_d = np.asarray(xdot_d, dtype=float)
         U0 = np.asarray(U0, dtype=float)
         nlp = self.nlp
+        if self.limits is not None:
+            U0 = self.limits.project_box(U0)
         X0 = self.problem.predict(x0, U0)[1:] if nlp.shooting == "multiple" else None
-        args = {"x0": nlp.pack(U0, X0), "p": np.concatenate([x0, xdot_d])}
-        if nlp.n_g:
+        args: dict = {"x0": nlp.pack(U0, X0), "p": np.concatenate([x0, xdot_d])}
+        if self.limits is not None and self._bounds is not None and np.isfinite(x0).all():
+            # the slack of the start: its own excess, the slack optimal for it
+            S0 = self.limits.excess(self.limits.rates_of_plan(x0, U0))
+            args.update(self._bounds, x0=nlp.pack(U0, X0, S0))
+        elif nlp.n_g:
             args.update(lbg=self._zeros_g, ubg=self._zeros_g)
         if not (np.isfinite(x0).all() and np.isfinite(xdot_d).all()):
             return math.nan, None, "failed"
@@ -104,7 +134,9 @@ class ReferenceSolver:
         U, _ = nlp.unpack(np.asarray(sol["x"], dtype=float))
         if not np.isfinite(U).all():
             return math.nan, None, "failed"
-        J = self.problem.cost(x0, xdot_d, U, "smoothed")
+        if self.limits is not None:  # IPOPT relaxes its bounds by 1e-8: back into the box
+            U = self.limits.project_box(U)
+        J = self.score(x0, xdot_d, U)
         if not math.isfinite(J):
             return math.nan, None, "failed"
         return J, U, status

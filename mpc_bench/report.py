@@ -255,6 +255,8 @@ def report_markdown(
     if tracking:
         parts.append(tracking)
 
+    parts += variant_sections(done)
+
     claims = _claims_section([c for c, _ in done])
     if claims:
         parts.append(claims)
@@ -270,6 +272,150 @@ def report_markdown(
     if figures:
         parts.append("## Figures\n\n" + "\n".join(f"![{p.stem}]({p.as_posix()})" for p in figures))
     return "\n".join(parts) + "\n"
+
+
+# ----------------------------------------------------------------------------- the variant
+#: the three ways to keep the wheels in their limits (docs/constraints.md), by settings
+VARIANTS = ("potentials only", "limits only", "both")
+
+
+def variant_of(settings: Mapping[str, Any]) -> str | None:
+    """Which of :data:`VARIANTS` a cell's (resolved) settings are: potentials (μ > 0) and/or
+    the limits as constraints; None for neither (μ = 0, no limits)."""
+    limits = settings.get("constraints", "none") == "limits"
+    potentials = float(settings.get("mu", 1.0)) > 0.0
+    if limits:
+        return "both" if potentials else "limits only"
+    return "potentials only" if potentials else None
+
+
+def _solves_limits(controller: str) -> bool:
+    from .controllers import get_controller
+
+    try:
+        return "limits" in get_controller(controller).scopes
+    except Exception:  # an unknown controller solves nothing
+        return False
+
+
+def variant_rows(done) -> list[list[str]]:
+    """Rows of the "potentials only vs limits only vs both" table: per scenario and
+    controller that solves the variant, one row per variant it ran (in :data:`VARIANTS`
+    order), when at least two of the three ran."""
+    by: dict[tuple[str, str], dict[str, RunMetrics]] = {}
+    for c, m in done:
+        v = variant_of(c.settings)
+        if v is not None and _solves_limits(c.controller):
+            # the controller and its tier, not the config (the variant is the row)
+            lab = c.controller + (" [c]" if c.settings.get("backend") == "c" else "")
+            by.setdefault((c.scenario, lab), {}).setdefault(v, m)
+    rows = []
+    for (scenario, lab), runs in by.items():
+        if len(runs) < 2:
+            continue
+        for v in VARIANTS:
+            m = runs.get(v)
+            if m is None:
+                continue
+            rows.append(
+                [
+                    scenario,
+                    lab,
+                    v,
+                    reach_counts(m),
+                    *(cell(x, ".2f") for x in reach_stats(m.reach_times_s)),
+                    cell(m.steer_rate_peak_cmd, ".2f"),
+                    cell(m.steer_rate_rms_cmd, ".2f"),
+                    cell(m.steer_rate_peak_actual, ".2f"),
+                    cell(m.steer_rate_rms_actual, ".2f"),
+                    cell(m.r_min, ".3f"),
+                    str(m.safe),
+                    cell(m.plan_excess_max, ".3g"),
+                    cell(m.plan_slack_max, ".3g"),
+                    cell(m.cmd_excess_max, ".3f"),
+                    str(m.cmd_over_limit_steps),
+                ]
+            )
+    return rows
+
+
+def violation_rows(done) -> list[list[str]]:
+    """Rows of the constraint-violation table: every finished cell."""
+    return [
+        [
+            c.scenario,
+            label(c),
+            variant_of(c.settings) or "neither",
+            cell(m.plan_excess_max, ".3g"),
+            cell(m.plan_excess_rms, ".3g"),
+            cell(m.plan_box_excess_max, ".3g"),
+            cell(m.plan_slack_mean, ".3g"),
+            cell(m.cmd_excess_max, ".3f"),
+            cell(m.cmd_excess_rms, ".4f"),
+            str(m.cmd_over_limit_steps),
+            cell(m.actual_excess_max, ".3f"),
+        ]
+        for c, m in done
+    ]
+
+
+def variant_sections(done) -> list[str]:
+    """The constrained variant's sections of the report (docs/constraints.md, "Reading the
+    report"): potentials only vs limits only vs both, when the bench ran two of them, and the
+    constraint violation of every cell, when any cell ran the variant."""
+    if not any(c.settings.get("constraints", "none") == "limits" for c, _ in done):
+        return []
+    parts = []
+    rows = variant_rows(done)
+    if rows:
+        header = [
+            "scenario",
+            "controller",
+            "variant",
+            "reached / judged",
+            _head("reach_times_s", "reach median"),
+            _head("reach_times_s", "reach max"),
+            _head("steer_rate_peak_cmd", "peak cmd"),
+            _head("steer_rate_rms_cmd", "RMS cmd"),
+            _head("steer_rate_peak_actual", "peak actual"),
+            _head("steer_rate_rms_actual", "RMS actual"),
+            "r_min",
+            "safe",
+            _head("plan_excess_max", "plan excess max"),
+            _head("plan_slack_max", "plan slack max"),
+            _head("cmd_excess_max", "cmd excess max"),
+            "steps cmd over limit",
+        ]
+        parts.append(
+            tables.markdown(
+                header, rows, "Constrained variant: potentials only vs limits only vs both"
+            )
+            + "\nSteering rates: peak and RMS over every plant sample and wheel, commanded (eq. 4 "
+            "of the commanded ICM) and actual (the modules, which clip at their limit). Plan "
+            "excess and slack: of the plans' predicted stages; cmd excess: of the commanded "
+            "rate between them.\n"
+        )
+    header = [
+        "scenario",
+        "controller",
+        "variant",
+        _head("plan_excess_max", "plan excess max"),
+        _head("plan_excess_rms", "plan excess RMS"),
+        _head("plan_box_excess_max", "plan box excess max"),
+        _head("plan_slack_mean", "plan slack mean"),
+        _head("cmd_excess_max", "cmd excess max"),
+        _head("cmd_excess_rms", "cmd excess RMS"),
+        "steps cmd over limit",
+        _head("actual_excess_max", "actual excess max"),
+    ]
+    parts.append(
+        tables.markdown(header, violation_rows(done), "Constraint violation of every controller")
+        + "\nExcess = max(0, |rate| − limit) of the steering rate, box excess = max(0, |u| − "
+        "u_max), slack = Σ excess of a plan; for runs without the variant they say how far the "
+        "plain problem goes beyond the robot's limits. Under the variant the gaps above are on "
+        "the constrained cost Φ.\n"
+    )
+    return parts
 
 
 def _claims_section(done: Sequence[Cell]) -> str:

@@ -27,7 +27,7 @@ from .results import RUN_JSON, TRACE_CSV
 from .robot import load_undercarriage
 from .scenario import Scenario, load_scenario
 from .settings import check_together, resolve
-from .sim import Trace, simulate
+from .sim import INFO_COLUMNS, Trace, simulate
 
 
 @dataclass
@@ -180,6 +180,11 @@ def trace_header(M: int) -> list[str]:
         "gap_abs",
         "gap_rel",
         "J_star",
+        "viol_rate_max",
+        "viol_rate_rms",
+        "viol_box_max",
+        "slack_sum",
+        *INFO_COLUMNS,
         "steer_rate_peak_cmd",
         "fighting_residual",
     ]
@@ -205,6 +210,11 @@ def trace_rows(outcome: RunOutcome, start: int = 0, stop: int | None = None) -> 
     nan_col = np.full(S, math.nan)
     evals = tr.evaluations if tr.evaluations is not None else nan_col
     cost_evals = tr.cost_evaluations if tr.cost_evaluations is not None else nan_col
+    viol = [
+        nan_col if v is None else v
+        for v in (tr.viol_rate_max, tr.viol_rate_rms, tr.viol_box_max, tr.slack_sum)
+    ]
+    info_cols = [tr.info_columns.get(key, nan_col) for key in INFO_COLUMNS]
     rows = []
     for k in range(start, stop):
         r = k - start
@@ -228,6 +238,8 @@ def trace_rows(outcome: RunOutcome, start: int = 0, stop: int | None = None) -> 
                 float(gap_abs[k]),
                 float(gap_rel[k]),
                 float(j_star[k]),
+                *(float(v[k]) for v in viol),
+                *(float(v[k]) for v in info_cols),
                 float(b["steer_peak_cmd"][r]),
                 float(b["residual_max"][r]),
                 *map(float, b["beta_sp_end"][r]),

@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from .constraints import Limits, LimitsConfig
 from .metrics import PlantStats, StepStats
 from .problem import POLE_BAND, RHO_HOLD
 from .robot import twist_to_spherical, wrap_angle
@@ -47,6 +48,10 @@ from .robot import twist_to_spherical, wrap_angle
 STEER_GAIN = 30.0
 #: when the commanded steering rate is above this fraction of the limit the wheel is "at limit"
 LIMIT_FRACTION = 0.999
+#: StepResult.info keys recorded per step as numeric trace columns (nan where a controller
+#: does not report them): the slack the solver itself reports (the constrained references),
+#: and the effort of the QPs of a step (sqp with a QP backend that reports it)
+INFO_COLUMNS = ("solver_slack_sum", "qp_iterations", "qp_time_s")
 #: steps per chunk of a streamed run (``keep_steps=False``): the ring of per-step rows
 CHUNK = 1000
 #: the per-step arrays a streamed run keeps one chunk of (the other ones are kept whole)
@@ -156,6 +161,15 @@ class Trace:
     #: (``pmp``: StepResult.info; nan otherwise)
     evaluations: np.ndarray | None = None
     cost_evaluations: np.ndarray | None = None
+    #: (S,) the plan's violation of the limits (docs/constraints.md, :class:`Violation`), for
+    #: every run whatever its ``constraints`` (nan for a step without a plan)
+    viol_rate_max: np.ndarray | None = None  #: largest rate excess of the plan [rad/s]
+    viol_rate_rms: np.ndarray | None = None  #: RMS rate excess over its M·N rows [rad/s]
+    viol_box_max: np.ndarray | None = None  #: largest box excess of its inputs [rad/s²]
+    slack_sum: np.ndarray | None = None  #: Σ excess, the slack it needs [rad/s]
+    #: (S,) numbers a controller reports in StepResult.info under the keys of
+    #: :data:`INFO_COLUMNS` (nan where it does not), e.g. a QP backend's per-step effort
+    info_columns: dict[str, np.ndarray] = field(default_factory=dict)
     build_time_s: float = math.nan
     info: dict[str, Any] = field(default_factory=dict)
     n_steps: int = 0  #: control steps S of the run
@@ -248,7 +262,10 @@ class ClosedLoop:
         )
         tau = np.arange(1, n_sub + 1) * dtp  # plant instants inside one period
         if stats is None:
-            stats = PlantStats(sc, controller.eval_problem)
+            stats = PlantStats(sc, controller.eval_problem, steer_rate_max=rb.steer_rate_max)
+        # the plans' violation of the limits is measured on every run, also the plain
+        # problem's (docs/constraints.md): the measure is the variant's, whatever is solved
+        measure = Limits(LimitsConfig.from_settings(self.settings, rb), rb, controller.eval_problem)
         # the plant spacing as the whole array tp would give it: tp[1] - tp[0]
         if n_sub > 1:
             stats.begin(tau[1] - tau[0])
@@ -283,7 +300,9 @@ class ClosedLoop:
         tr = _allocate(S, P, M, controller, record_plant, plan_every, C)
         tr.steps_kept = keep_steps
         tr.stats = stats
-        sstats = tr.step_stats = StepStats(controller.eval_problem)
+        sstats = tr.step_stats = StepStats(
+            controller.eval_problem, steer_rate_max=rb.steer_rate_max
+        )
         if not keep_steps:
             tr.spill = StepSpill()
         k0 = 0  # first step of the current chunk
@@ -318,6 +337,7 @@ class ClosedLoop:
 
             r = k - k0  # row of the step in the chunked arrays (= k when the steps are kept)
             _record_step(tr, k, r, t, sp, sp_idx, (m_rho, m_phi, m_theta), x0, u, status, res)
+            _record_violation(tr, k, measure, x0, res)
 
             # --- commanded ICM trajectory over the period (eq. 9 with u held)
             phi_c = x0[0] + x0[2] * tau + 0.5 * u[0] * tau * tau
@@ -450,6 +470,11 @@ def _allocate(S, P, M, controller, record_plant: bool, plan_every: int, C: int) 
         beta_dot_end=np.zeros((C, M)),
         evaluations=np.full(S, np.nan),
         cost_evaluations=np.full(S, np.nan),
+        viol_rate_max=np.full(S, np.nan),
+        viol_rate_rms=np.full(S, np.nan),
+        viol_box_max=np.full(S, np.nan),
+        slack_sum=np.full(S, np.nan),
+        info_columns={key: np.full(S, np.nan) for key in INFO_COLUMNS},
         n_steps=S,
         plan_x0=np.full((U_steps.size, 4), np.nan) if N else None,
         plan_xdot_d=np.full((U_steps.size, 2), np.nan) if N else None,
@@ -496,6 +521,27 @@ def _record_step(tr, k, r, t, sp, sp_idx, meas, x0, u, status, res) -> None:
     if tr.U is not None and res.U is not None and res.U.shape == tr.U.shape[1:]:
         if on_plan:  # only the steps the gaps need
             tr.U[i] = res.U
+
+
+def _record_violation(tr: Trace, k: int, measure: Limits, x0, res) -> None:
+    """The violation of step ``k``'s plan (outside the timed region, like the plan's cost),
+    and the numbers of :data:`INFO_COLUMNS` it reports."""
+    if res is None:
+        return
+    for key, col in tr.info_columns.items():
+        v = res.info.get(key)
+        if isinstance(v, int | float) and not isinstance(v, bool):
+            col[k] = v
+    U = res.U
+    if U is None or tr.viol_rate_max is None or not np.isfinite(U).all():
+        return
+    if not np.isfinite(x0).all():
+        return
+    with np.errstate(over="ignore", invalid="ignore"):  # a diverging plan says so (inf)
+        v = measure.violation(x0, U)
+    tr.viol_rate_max[k], tr.viol_rate_rms[k] = v.rate_max, v.rate_rms
+    assert tr.viol_box_max is not None and tr.slack_sum is not None
+    tr.viol_box_max[k], tr.slack_sum[k] = v.box_max, v.slack_sum
 
 
 def simulate(

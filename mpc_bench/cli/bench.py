@@ -36,7 +36,8 @@ def add_arguments(p) -> None:
         default=[],
         metavar="NAME=K1=V1,K2=V2",
         help="a named config of setting overrides (repeatable; default: one config 'default' "
-        "with the paper settings)",
+        "with the paper settings); the constrained variant's by name: potentials, limits, "
+        "limits-nopot, or 'variant' for all three",
     )
     add_set_argument(p, "override a setting in every config (repeatable)")
     add_executor_arguments(p)
@@ -66,7 +67,7 @@ def spec_from_args(args):
         BENCH_GAP_EVERY,
         BenchSpec,
         default_backends,
-        parse_config,
+        parse_configs,
         select_controllers,
         select_scenarios,
     )
@@ -77,7 +78,7 @@ def spec_from_args(args):
         common.update(parse_assignments([f"budget_ms={args.budget_ms}"]))
     gap_every = BENCH_GAP_EVERY if args.gap_every is None else args.gap_every
     common.update(parse_assignments([f"gap_every={gap_every}"]))
-    configs = tuple(parse_config(c) for c in args.configs) or (("default", {}),)
+    configs = parse_configs(args.configs) or (("default", {}),)
     backends = default_backends() if args.backends is None else tuple(names(args.backends) or ())
     if "c" in backends and args.backends is not None:
         from ..codegen import require_compiler

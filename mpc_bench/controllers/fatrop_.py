@@ -185,6 +185,6 @@ class FatropController(Controller):
             info["fallback"] = "shifted previous plan"
         else:
             self._X, self._S = X, S
-            info["slack_sum"] = float(S.sum())
+            info["solver_slack_sum"] = float(S.sum())
         self._U = U
         return self.plan_result(x0, xdot_d, U, status, iters, solver_time_s=t_solver, info=info)

@@ -186,7 +186,7 @@ class IpoptController(Controller):
             # the box it is defined on, the slack on s >= 0 (docs/constraints.md)
             U = self.limits.project_box(U)
             self._S = np.maximum(nlp.slack(w), 0.0)
-            info["slack_sum"] = float(self._S.sum())
+            info["solver_slack_sum"] = float(self._S.sum())
         if U is None:
             # Defined fallback (docs/faults.md): the shifted previous plan, duals forgotten.
             U = U_warm
