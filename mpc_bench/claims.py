@@ -379,3 +379,63 @@ def tracking_markdown(
             tables.markdown(["scenario", "claim", "holds", "evidence"], body, "Verdicts: tracking"),
         ]
     )
+
+
+# ----------------------------------------------------------------------------- the variant
+#: [rad/s] a plan is within the steering-rate limit when its largest excess is below this:
+#: far above what the references' tolerances leave (about 1e-7 at tol=mid), far below the
+#: excess of a plan that ignores the limit (the plain problem's plans reach 1-10 rad/s)
+PLAN_LIMIT_TOL = 1e-3
+
+
+def potentials_verdicts(limits_only: Mapping[tuple[str, str], RunMetrics]) -> list[dict[str, Any]]:
+    """ "Are the potentials still needed once the limit is a constraint?", per controller, from
+    its runs of the limits-only config (μ = 0, ``constraints = limits``), keyed (scenario,
+    controller).  Fixed rule (docs/constraints.md): **not needed** when on every scenario the
+    limits-only run is ``safe`` (r_min ≥ 0.25 and peak commanded rate ≤ 3× the limit),
+    reaches every judged set point and its plans stay within the limit
+    (``plan_excess_max`` ≤ :data:`PLAN_LIMIT_TOL`); **needed** otherwise, naming the
+    scenarios that fail and why.  The commanded rate between the plans' stages is shown in
+    the evidence, not judged: the constraint holds at the stages it is imposed on."""
+    by: dict[str, list[tuple[str, RunMetrics]]] = {}
+    for (scenario, controller), m in sorted(limits_only.items()):
+        by.setdefault(controller, []).append((scenario, m))
+    out = []
+    for controller, runs in by.items():
+        fails = []
+        for scenario, m in runs:
+            why = []
+            if not m.safe:
+                why.append(f"unsafe (r_min {m.r_min:.3f}, peak cmd {m.steer_rate_peak_cmd:.1f})")
+            if not m.reached:
+                why.append(f"reached {m.setpoints_reached}/{m.setpoints_judged}")
+            if not (m.plan_excess_max <= PLAN_LIMIT_TOL):
+                why.append(f"plan excess {m.plan_excess_max:.3g} rad/s")
+            if why:
+                fails.append(f"{scenario}: {', '.join(why)}")
+        worst_cmd = max((m.cmd_excess_max for _, m in runs), default=math.nan)
+        r_min = min((m.r_min for _, m in runs), default=math.nan)
+        evidence = (
+            "; ".join(fails)
+            if fails
+            else f"safe, reached and within the limit on {len(runs)} scenario(s); "
+            f"min r_min {r_min:.3f}, largest cmd excess {worst_cmd:.2f} rad/s"
+        )
+        out.append(
+            {
+                "controller": controller,
+                "claim": "potentials needed once the limit is a constraint",
+                "holds": bool(fails),
+                "evidence": evidence,
+            }
+        )
+    return out
+
+
+def potentials_markdown(vs: Iterable[Mapping[str, Any]]) -> str:
+    body = [[v["controller"], {True: "yes", False: "no"}[v["holds"]], v["evidence"]] for v in vs]
+    return tables.markdown(
+        ["controller", "potentials needed", "evidence"],
+        body,
+        "Verdict: are the potentials needed once the limit is a constraint?",
+    )

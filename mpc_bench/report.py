@@ -395,6 +395,20 @@ def variant_sections(done) -> list[str]:
             "excess and slack: of the plans' predicted stages; cmd excess: of the commanded "
             "rate between them.\n"
         )
+    from . import claims
+
+    limits_only = {
+        (c.scenario, c.controller + (" [c]" if c.settings.get("backend") == "c" else "")): m
+        for c, m in done
+        if variant_of(c.settings) == "limits only" and _solves_limits(c.controller)
+    }
+    if limits_only:
+        parts.append(
+            claims.potentials_markdown(claims.potentials_verdicts(limits_only))
+            + f"\nRule: *no* when on every scenario the limits-only run (mu=0) is safe, "
+            f"reaches every judged set point and its plans exceed the limit by at most "
+            f"{claims.PLAN_LIMIT_TOL:g} rad/s (docs/constraints.md).\n"
+        )
     header = [
         "scenario",
         "controller",

@@ -30,6 +30,10 @@ def warn_unread(keys, controllers) -> None:
     from ..settings import SETTINGS, unread_settings
 
     for k in unread_settings(list(dict.fromkeys(keys)), list(controllers)):
+        if k == "constraints":
+            # not "no effect": a controller without the variant refuses it (one-line error),
+            # and a bench runs the variant's configs only on the controllers that solve it
+            continue
         warn(
             f"warning: setting {k} ({SETTINGS[k].scope} scope) is not read by "
             f"{', '.join(controllers)}; it has no effect"
