@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .casadi_model import build_ipopt_limits_nlp, build_ipopt_nlp, map_status
+from .casadi_model import LimitsNLP, build_ipopt_limits_nlp, build_ipopt_nlp, map_status
 from .constraints import Limits
 from .problem import Problem, ProblemConfig, shift_horizon
 
@@ -118,7 +118,8 @@ class ReferenceSolver:
             U0 = self.limits.project_box(U0)
         X0 = self.problem.predict(x0, U0)[1:] if nlp.shooting == "multiple" else None
         args: dict = {"x0": nlp.pack(U0, X0), "p": np.concatenate([x0, xdot_d])}
-        if self.limits is not None and self._bounds is not None and np.isfinite(x0).all():
+        if isinstance(nlp, LimitsNLP) and self._bounds is not None and np.isfinite(x0).all():
+            assert self.limits is not None
             # the slack of the start: its own excess, the slack optimal for it
             S0 = self.limits.excess(self.limits.rates_of_plan(x0, U0))
             args.update(self._bounds, x0=nlp.pack(U0, X0, S0))

@@ -539,8 +539,9 @@ def _record_violation(tr: Trace, k: int, measure: Limits, x0, res) -> None:
         return
     with np.errstate(over="ignore", invalid="ignore"):  # a diverging plan says so (inf)
         v = measure.violation(x0, U)
+    assert tr.viol_rate_rms is not None and tr.viol_box_max is not None
+    assert tr.slack_sum is not None  # allocated together with viol_rate_max
     tr.viol_rate_max[k], tr.viol_rate_rms[k] = v.rate_max, v.rate_rms
-    assert tr.viol_box_max is not None and tr.slack_sum is not None
     tr.viol_box_max[k], tr.slack_sum[k] = v.box_max, v.slack_sum
 
 

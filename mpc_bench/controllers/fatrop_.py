@@ -179,7 +179,7 @@ class FatropController(Controller):
             "tol": self.tol_profile,
             "fatrop_time_s": t_fatrop,
         }
-        if U is None:
+        if U is None or S is None:
             U = U_warm
             self._X = self._S = None
             info["fallback"] = "shifted previous plan"
