@@ -17,6 +17,11 @@ returns the shifted previous plan, which also becomes the next warm start, as ``
 ``solver_time_s`` is CasADi's ``t_wall_total`` of the call (fatrop's own ``time_total`` is in
 ``info``).
 
+With ``constraints = limits`` (docs/constraints.md) a separate NLP and step are used
+(:func:`mpc_bench.casadi_model.build_fatrop_limits_nlp`, :meth:`FatropController._solve_limits`):
+the stage-wise slack s_k joins u_k as a stage control, and stage k's steering-rate rows (eq. 4),
+s_k ≥ 0 and the box on u_k follow its defect, the order fatrop's structure detection accepts.
+
 fatrop can stop, reporting success, at a stationary point that is not the best minimum of this
 non-convex cost: the gap computation counts such steps as ``false_successes``
 (:func:`mpc_bench.metrics.compute_gaps`).

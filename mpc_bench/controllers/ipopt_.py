@@ -14,6 +14,12 @@ inside CasADi, or a non-finite iterate) the step returns the shifted previous pl
 becomes the next warm start, with its duals cleared.  ``solver_time_s`` is IPOPT's own
 ``t_wall_total``; the wall time of the whole call is taken by :meth:`Controller.step`.
 
+With ``constraints = limits`` (docs/constraints.md) the NLP is
+:func:`mpc_bench.casadi_model.build_ipopt_limits_nlp` instead: the slack S as decision, the 2MN
+steering-rate rows of eq. (4), the box on u and s ≥ 0 as variable bounds, objective J + w_s Σ s;
+warm-started the same way (the slack from the warm plan's own excess), its plan clipped into the
+box (IPOPT relaxes bounds by ~1e-8), the slack it used in ``info["solver_slack_sum"]``.
+
 ``ipopt-jit`` (:class:`IpoptJitController`) is the same controller with the NLP's functions
 JIT-compiled to C when it is built; it is unavailable without a C compiler.
 """
