@@ -81,7 +81,7 @@ def test_registry_builds_fatrop():
     assert get_controller("fatrop") is FatropController
     c = build_controller("fatrop", SETTINGS, ROBOT)
     assert c.name == "fatrop" and c.tol == 1e-9 and c.build_time_s > 0
-    assert c.scopes == ("nlp",) and "nlp" in IpoptController.scopes
+    assert c.scopes == ("nlp", "limits") and "nlp" in IpoptController.scopes
 
 
 def test_fatrop_agrees_with_ipopt_and_reference(ipopt, reference):
