@@ -493,6 +493,10 @@ SUMMARY_ROWS = (
         lambda m: f"{m.steer_rate_peak_cmd:.2f} / {m.steer_rate_peak_actual:.2f}",
     ),
     ("steer rate RMS cmd [rad/s]", lambda m: f"{m.steer_rate_rms_cmd:.2f}"),
+    (
+        "over the limit: plan / cmd [rad/s], steps",
+        lambda m: f"{m.plan_excess_max:.3g} / {m.cmd_excess_max:.3g}, {m.cmd_over_limit_steps}",
+    ),
     ("min r_i / time inside r0 [s]", lambda m: f"{m.r_min:.3f} / {m.time_inside_r0_s:.2f}"),
     ("sign changes dphi / dtheta", lambda m: f"{m.sign_changes_dphi} / {m.sign_changes_dtheta}"),
     ("RMS du [rad/s^2]", lambda m: f"{m.du_rms:.3f}"),

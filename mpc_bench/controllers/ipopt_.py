@@ -138,11 +138,15 @@ class IpoptController(Controller):
     def _warm_states(self, x0, U_warm) -> np.ndarray:
         return warm_states(self.eval_problem, self._X, x0, U_warm)
 
-    def _warm_slack(self, x0, U_warm) -> np.ndarray:
+    def _warm_slack(self, x0, U_warm, X_warm) -> np.ndarray:
         """Slack start: the excess of the warm start's own rates (the slack optimal for it,
-        docs/constraints.md), so that a start beyond the limit begins feasible."""
+        docs/constraints.md), so that a start beyond the limit begins feasible; from the warm
+        states in multiple shooting, else predicted from U_warm."""
         assert self.limits is not None
-        return self.limits.excess(self.limits.rates_of_plan(x0, U_warm))
+        rates = (
+            self.limits.rates_of_plan(x0, U_warm) if X_warm is None else self.limits.rates(X_warm)
+        )
+        return self.limits.excess(rates)
 
     def _solve(self, x0, target, xdot_d) -> StepResult:
         nlp = self.nlp
@@ -157,7 +161,7 @@ class IpoptController(Controller):
         }
         if self._bounds is not None:
             args.update(self._bounds, lam_g0=nlp.shift_lam_g(self._lam_g))
-            args["x0"] = nlp.pack(U_warm, X_warm, self._warm_slack(x0, U_warm))
+            args["x0"] = nlp.pack(U_warm, X_warm, self._warm_slack(x0, U_warm, X_warm))
         elif nlp.n_g:
             args.update(lbg=self._zeros_g, ubg=self._zeros_g, lam_g0=nlp.shift_lam_g(self._lam_g))
         raw, iters, t_solver, sol = "unknown", 0, math.nan, None
