@@ -24,6 +24,7 @@ the angle wrap is :func:`mpc_bench.robot.wrap_angle`, with :func:`wrap_fast` its
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
 
 import numpy as np
@@ -385,10 +386,23 @@ class Problem:
         """(J(U), ∂J/∂U) in condensed form."""
         return self.cost_grad_z(self.free_response(x0), xdot_d, U, kind)
 
-    def cost_grad_z(self, Z0, xdot_d, U, kind: str | None = None) -> tuple[float, np.ndarray]:
+    def cost_grad_z(
+        self,
+        Z0,
+        xdot_d,
+        U,
+        kind: str | None = None,
+        state_term: Callable[[np.ndarray], tuple[float, np.ndarray]] | None = None,
+    ) -> tuple[float, np.ndarray]:
         """(J(U), ∂J/∂U) given the free response Z0 = :meth:`free_response` (x_0): the hot path.
 
         The PMP controller computes Z0 once per control step and calls this every iteration.
+
+        ``state_term`` adds a further function ψ of the predicted states: called with
+        Z = (P; V) of x_1..x_N (2N, 2), it returns (ψ, ∂ψ/∂Z), which is added to J and to the
+        state gradient before the one product Gᵀ·gz (the condensed costate sum of eq. 16), so
+        ∇(J + ψ) = U R + Gᵀ (∇_Z ℓ + ∂ψ/∂Z).  The augmented Lagrangian of the steering-rate
+        limit is such a term (docs/constraints.md).
         """
         N = self.cfg.N
         Z = Z0 + self.G @ U
@@ -397,9 +411,13 @@ class Problem:
         gz = np.empty((2 * N, 2))
         gz[:N] = gP
         np.multiply(ev, self._qv, out=gz[N:])
+        J = 0.5 * float((U * U * self._rdiag).sum()) + 0.5 * float((ev * gz[N:]).sum())
+        if state_term is not None:
+            psi, gpsi = state_term(Z)
+            J += psi
+            gz += gpsi
         grad = self.GT @ gz
         grad += U * self._rdiag
-        J = 0.5 * float((U * U * self._rdiag).sum()) + 0.5 * float((ev * gz[N:]).sum())
         return J + float(Jp.sum()), grad
 
     def grad_z(self, Z0, xdot_d, U) -> np.ndarray:

@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import ConfigError
 from .base import Controller, StepResult, shift_plan
 from .step_rules import ProblemOracle, descend, make_rule
 
@@ -38,7 +39,7 @@ class PMPController(Controller):
     description = (
         "the paper's hand-written PMP gradient descent (eq. 23-24), fixed K and iterations"
     )
-    scopes = ("pmp", "backend")
+    scopes = ("pmp", "backend", "limits")
 
     def _build(self) -> None:
         self.K = float(self.settings["K"])
@@ -49,6 +50,14 @@ class PMPController(Controller):
         self.diverge_factor = float(self.settings["diverge_factor"])
         self.rule = make_rule(str(self.settings.get("step", "fixed")), self.K)
         self.backend = str(self.settings["backend"])
+        # constraints = limits: projection and augmented Lagrangian, numpy only (.pmp_limits)
+        self._al: Any = None
+        if self.limits is not None:
+            if self.backend == "c":
+                raise ConfigError("pmp: constraints = limits needs backend = numpy")
+            from .pmp_limits import AugmentedLagrangian
+
+            self._al = AugmentedLagrangian(self.limits, self.problem)
         # the compiled step (codegen.pmp_step.PMPStepKernel or codegen.pmp_rules.PMPRuleKernel)
         self._kernel: Any = None
         if self.backend == "c":
@@ -69,6 +78,8 @@ class PMPController(Controller):
     def _reset(self) -> None:
         self._U = np.zeros((self.cfg.N, 2))
         self.rule.reset()
+        if self._al is not None:
+            self._al.reset()
 
     def _solve(self, x0, target, xdot_d) -> StepResult:
         if self._kernel is not None:
@@ -87,9 +98,16 @@ class PMPController(Controller):
     def _descend(self, x0, xdot_d):
         """One step in numpy: (U, U_warm, J(U_warm), smoothed J(U), iterations, work)."""
         warm = shift_plan(self._U)
-        d = descend(self.rule, ProblemOracle(self.problem, x0, xdot_d), warm, self.evaluations)
+        if self._al is not None:  # constraints = limits: L_A on the box (docs/constraints.md)
+            oracle: Any = self._al.oracle(x0, xdot_d)
+            d = descend(self.rule, oracle, warm, self.evaluations, project=self._al.project)
+        else:
+            oracle = ProblemOracle(self.problem, x0, xdot_d)
+            d = descend(self.rule, oracle, warm, self.evaluations)
         iterations = self.evaluations if self.rule.name == "fixed" else d.steps
         work = {"evaluations": d.grad_evals, "cost_evaluations": d.cost_evals}
+        if self._al is not None:
+            work.update(self._al.update(oracle, d.U))
         return d.U, warm, d.J_start, self.smoothed_cost(x0, xdot_d, d.U), iterations, work
 
     def _compiled(self, x0, xdot_d):

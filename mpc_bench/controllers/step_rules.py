@@ -72,13 +72,23 @@ class Iterate:
 
 @dataclass
 class Counter:
-    """Counts the evaluations of one control step and keeps the best point seen."""
+    """Counts the evaluations of one control step and keeps the best point seen.
+
+    ``project`` (the projection hook of :func:`descend`, None: identity) maps every point the
+    counter evaluates into the feasible set first, so that a rule's line-search trials are
+    projected points and the best point kept is one of them.
+    """
 
     oracle: Oracle
     grad_evals: int = 0
     cost_evals: int = 0
     best_U: np.ndarray | None = None
     best_J: float = math.inf
+    project: Callable[[np.ndarray], np.ndarray] | None = None
+
+    def proj(self, U: np.ndarray) -> np.ndarray:
+        """U projected by the hook (U itself, the same object, without one)."""
+        return U if self.project is None else self.project(U)
 
     def _seen(self, U: np.ndarray, J: float) -> None:
         if J < self.best_J:  # False for nan: a non-finite point is never the best
@@ -86,19 +96,21 @@ class Counter:
 
     def cost(self, U: np.ndarray) -> float:
         self.cost_evals += 1
+        U = self.proj(U)
         J = self.oracle.cost(U)
         self._seen(U, J)
         return J
 
     def cost_grad(self, U: np.ndarray) -> tuple[float, np.ndarray]:
         self.grad_evals += 1
+        U = self.proj(U)
         J, g = self.oracle.cost_grad(U)
         self._seen(U, J)
         return J, g
 
     def grad(self, U: np.ndarray) -> np.ndarray:
         self.grad_evals += 1
-        return self.oracle.grad(U)
+        return self.oracle.grad(self.proj(U))
 
 
 @dataclass
@@ -269,7 +281,8 @@ class Nesterov(StepRule):
     def trial(self, it, ev):
         gg = float(np.vdot(it.g, it.g))
         for _ in range(MAX_BACKTRACKS):
-            x_new = it.U - self.alpha * it.g
+            # projected (descend's hook; identity without one): x is the feasible sequence
+            x_new = ev.proj(it.U - self.alpha * it.g)
             Jx_new = ev.cost(x_new)
             if Jx_new <= it.J - 0.5 * self.alpha * gg:  # the step fits the local curvature
                 break
@@ -309,6 +322,7 @@ def descend(
     U0: np.ndarray,
     budget: int,
     observe: Callable[[StepRule, Iterate, Counter], None] | None = None,
+    project: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> Descent:
     """Gradient descent on J from U0 with at most ``budget`` gradient evaluations (eq. 23-24).
 
@@ -319,8 +333,14 @@ def descend(
     the iterate kept (guarded rules only).  The plan is ``rule.final``.  ``observe`` (the
     convergence profiles of :mod:`mpc_bench.profiles`) is called after every gradient
     evaluation, the warm start's included.
+
+    ``project`` (projected gradient, GRAMPC-style; docs/constraints.md): every point the loop
+    or a rule evaluates is projected first (:class:`Counter`), the iterate stores the projected
+    point, and so does the plan returned; BB's s and the line searches then see projected
+    steps.  Without it (None) the loop is exactly the unprojected one.
     """
-    ev = Counter(oracle)
+    ev = Counter(oracle, project=project)
+    U0 = ev.proj(U0)
     J0, g0 = ev.cost_grad(U0)
     it = Iterate(U0, J0, g0)
     rule.start(it)
@@ -332,6 +352,7 @@ def descend(
         if proposal is None:  # the rule found no acceptable step: more gradients won't help
             break
         U, J = proposal
+        U = ev.proj(U)  # a trial the rule evaluated is projected already: the same point
         if J is None and rule.needs_cost:
             J, g = ev.cost_grad(U)
         else:
@@ -345,7 +366,7 @@ def descend(
             steps += 1
         if observe is not None:
             observe(rule, it, ev)
-    return Descent(rule.final(it, ev), J0, steps, ev.grad_evals, ev.cost_evals)
+    return Descent(ev.proj(rule.final(it, ev)), J0, steps, ev.grad_evals, ev.cost_evals)
 
 
 @dataclass

@@ -1,0 +1,176 @@
+"""``pmp`` on the constrained problem (docs/constraints.md, "pmp on the constrained problem").
+
+The paper's descent (eq. 23-24) extended GRAMPC-style to the limits of
+:mod:`mpc_bench.constraints`:
+
+- the **box** |u_{k,a}| ≤ u_max by projection: every point a step rule evaluates is projected
+  onto the box (the ``project`` hook of :func:`.step_rules.descend`), and the gradient the rules
+  see has the components that push out of an active bound set to zero (the reduced gradient of
+  projected-gradient methods), so that the line searches' decrease tests measure the step that
+  is actually taken;
+- the **steering-rate limit** |c_i(x_k)| ≤ β̇_max by an augmented Lagrangian in
+  Powell-Hestenes-Rockafellar form.  The two inequalities of a row (k, i),
+  h⁺ = c − β̇_max ≤ 0 and h⁻ = −c − β̇_max ≤ 0, carry multipliers λ⁺, λ⁻ ≥ 0 and share the
+  penalty ρ:
+
+      L_A(U) = J(U) + Σ_{k,i,±} ψ(h^±_{k,i}; λ^±_{k,i}, ρ),
+      ψ(h; λ, ρ) = (max(0, λ + ρh)² − λ²) / (2ρ),       ∂ψ/∂h = max(0, λ + ρh).
+
+  Its gradient goes through the condensed costate sum (docs/problem.md): with
+  ∂ψ/∂c = max(0, λ⁺ + ρh⁺) − max(0, λ⁻ + ρh⁻) (N, M) and ∂c/∂x (N, M, 4) of
+  :meth:`~mpc_bench.constraints.Limits.rates_jacobian`, the state gradient
+  ∂ψ/∂x_k = Σ_i ∂ψ/∂c_{k,i} ∂c_{k,i}/∂x_k is added to ∇_Z ℓ before the product Gᵀ·gz
+  (:meth:`~mpc_bench.problem.Problem.cost_grad_z`'s ``state_term``), never the dense ∂c/∂U.
+
+Real-time iteration: per control step the rule's inner descent on L_A (the whole budget of
+gradient evaluations, λ and ρ fixed), then one first-order multiplier update at the plan U,
+
+    λ^± ← min(w_s, max(0, λ^± + ρ h^±(U))),
+
+capped at the slack weight w_s (the exact L1 penalty's multipliers lie in [0, w_s], so a
+state beyond the limit that no input can cure does not wind the multipliers up without bound),
+and the penalty update on the plan's violation V = max_{k,i} max(0, |c| − β̇_max):
+
+    ρ ← min(γ ρ, ρ_max)   if V > V_tol and V > θ V_prev,
+
+else ρ unchanged.  λ is then shifted along the horizon like U (drop stage 1, repeat stage N).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..constraints import Limits
+from ..problem import Problem, shift_horizon
+
+#: initial penalty ρ_0 [cost per (rad/s)²]: stiff enough that the first control steps already
+#: push the rates towards the limit, soft enough that ρ·|∂c/∂U|² stays inside the fixed rule's
+#: stable range 2/K (docs/constraints.md)
+AL_PENALTY = 10.0
+#: cap on ρ: beyond it the AL curvature would make the paper's fixed K unstable; exactness comes
+#: from the multipliers, not from ρ → ∞
+AL_PENALTY_MAX = 100.0
+AL_GAMMA = 2.0  #: penalty increase factor γ
+AL_THETA = 0.5  #: "not shrunk enough": V above this fraction of the previous step's V
+AL_VTOL = 1e-3  #: violation [rad/s] below which the penalty is left alone
+
+
+@dataclass
+class ALState:
+    """Multipliers and penalty of the augmented Lagrangian, carried across control steps."""
+
+    lam: np.ndarray  #: (N, 2M): λ⁺ in columns :M, λ⁻ in M:, rows the stages k = 1..N
+    rho: float
+    v_prev: float = math.inf
+
+
+@dataclass
+class ALOracle:
+    """:class:`~.step_rules.Oracle` of L_A at one (x_0, ẋ_d, λ, ρ), the box reduced gradient."""
+
+    limits: Limits
+    problem: Problem
+    x0: np.ndarray
+    xdot_d: np.ndarray
+    lam: np.ndarray
+    rho: float
+    Z0: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.Z0 = self.problem.free_response(self.x0)
+        M = self.limits.M
+        self._lp, self._lm = self.lam[:, :M], self.lam[:, M:]
+        self._bmax = self.limits.cfg.steer_rate_max
+        self._umax = self.limits.cfg.u_max
+
+    # ----------------------------------------------------------- ψ and its state gradient
+    def _psi(self, c: np.ndarray) -> tuple[float, np.ndarray]:
+        """(Σ ψ, ∂Σψ/∂c) of the rates c (N, M), PHR form."""
+        rho = self.rho
+        mp = np.maximum(self._lp + rho * (c - self._bmax), 0.0)
+        mm = np.maximum(self._lm + rho * (-c - self._bmax), 0.0)
+        psi = float((mp * mp - self._lp * self._lp + mm * mm - self._lm * self._lm).sum())
+        return psi / (2.0 * rho), mp - mm
+
+    def state_term(self, Z: np.ndarray) -> tuple[float, np.ndarray]:
+        """(ψ, ∂ψ/∂Z) at Z = (P; V) of x_1..x_N: ∂ψ/∂x_k = Σ_i ∂ψ/∂c_{k,i} ∂c_{k,i}/∂x_k."""
+        N = self.problem.cfg.N
+        X = np.hstack([Z[:N], Z[N:]])
+        c, Jx = self.limits.rates_jacobian(X)
+        psi, dc = self._psi(c)
+        gx = np.einsum("nm,nmj->nj", dc, Jx)
+        return psi, np.vstack([gx[:, :2], gx[:, 2:]])
+
+    def rates(self, U: np.ndarray) -> np.ndarray:
+        N = self.problem.cfg.N
+        Z = self.Z0 + self.problem.G @ U
+        return self.limits.rates(np.hstack([Z[:N], Z[N:]]))
+
+    # ----------------------------------------------------------- L_A
+    def al_cost_grad(self, U: np.ndarray) -> tuple[float, np.ndarray]:
+        """(L_A(U), ∇L_A(U)), the full gradient (no box reduction)."""
+        return self.problem.cost_grad_z(self.Z0, self.xdot_d, U, state_term=self.state_term)
+
+    def _reduce(self, U: np.ndarray, g: np.ndarray) -> np.ndarray:
+        # at an active bound a component of −g that points out of the box is cut by the
+        # projection anyway; zeroing it makes the rules' decrease tests (|g|² in armijo and
+        # nesterov) measure the step that is taken
+        out = ((U >= self._umax) & (g < 0.0)) | ((U <= -self._umax) & (g > 0.0))
+        return np.where(out, 0.0, g) if out.any() else g
+
+    def cost(self, U: np.ndarray) -> float:
+        psi, _ = self._psi(self.rates(U))
+        return self.problem.cost(self.x0, self.xdot_d, U) + psi
+
+    def cost_grad(self, U: np.ndarray) -> tuple[float, np.ndarray]:
+        L, g = self.al_cost_grad(U)
+        return L, self._reduce(U, g)
+
+    def grad(self, U: np.ndarray) -> np.ndarray:
+        return self.cost_grad(U)[1]
+
+
+class AugmentedLagrangian:
+    """The multipliers and penalty of one ``pmp`` controller and their updates (module doc)."""
+
+    def __init__(self, limits: Limits, problem: Problem, rho0: float = AL_PENALTY):
+        self.limits = limits
+        self.problem = problem
+        self.rho0 = float(rho0)
+        self.reset()
+
+    def reset(self) -> None:
+        self.state = ALState(np.zeros((self.problem.cfg.N, 2 * self.limits.M)), self.rho0)
+
+    def oracle(self, x0, xdot_d) -> ALOracle:
+        """The oracle of this control step: λ shifted from the last step, ρ."""
+        s = self.state
+        return ALOracle(self.limits, self.problem, x0, xdot_d, s.lam, s.rho)
+
+    def project(self, U: np.ndarray) -> np.ndarray:
+        return self.limits.project_box(U)
+
+    def update(self, oracle: ALOracle, U: np.ndarray) -> dict[str, float]:
+        """Multiplier and penalty update at the plan U, then the shift; the step's info."""
+        s, cfg = self.state, self.limits.cfg
+        c = oracle.rates(U)
+        h = np.hstack([c - cfg.steer_rate_max, -c - cfg.steer_rate_max])
+        lam = np.clip(s.lam + s.rho * h, 0.0, cfg.slack_weight)
+        excess = np.maximum(np.abs(c) - cfg.steer_rate_max, 0.0)
+        v = float(excess.max())
+        info = {
+            "viol_rate_max": v,
+            "viol_box_max": float(np.maximum(np.abs(U) - cfg.u_max, 0.0).max()),
+            # the penalty and multipliers this plan was computed with
+            "al_penalty": s.rho,
+            "al_lambda_max": float(s.lam.max()),
+        }
+        if v > AL_VTOL and v > AL_THETA * s.v_prev:
+            s.rho = min(AL_GAMMA * s.rho, AL_PENALTY_MAX)
+        s.v_prev = v
+        # stage k of this plan is stage k − 1 of the next one, like U
+        s.lam = shift_horizon(lam)
+        return info
