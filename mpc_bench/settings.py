@@ -105,6 +105,24 @@ _OTHER = [
         positive=True,
         scope="pmp",
     ),
+    Setting(
+        "al_penalty",
+        0.0,
+        "-",
+        "PMP under constraints=limits: initial AL penalty rho_0 (0: the step rule's default)",
+        float,
+        minimum=0.0,
+        scope="pmp",
+    ),
+    Setting(
+        "al_penalty_max",
+        0.0,
+        "-",
+        "PMP under constraints=limits: cap on the AL penalty rho (0: the step rule's default)",
+        float,
+        minimum=0.0,
+        scope="pmp",
+    ),
     # --- the constrained variant (docs/constraints.md)
     Setting(
         "constraints",

@@ -58,6 +58,11 @@ AL_THETA = 0.5  #: "not shrunk enough": V above this fraction of the previous st
 AL_VTOL = 1e-3  #: violation [rad/s] below which the penalty is left alone
 
 
+def penalty_defaults(rule: str) -> tuple[float, float]:
+    """(ρ_0, ρ_max) for the step rule ``rule``."""
+    return AL_PENALTY, AL_PENALTY_MAX
+
+
 @dataclass
 class ALState:
     """Multipliers and penalty of the augmented Lagrangian, carried across control steps."""
@@ -85,6 +90,9 @@ class ALOracle:
         self._lp, self._lm = self.lam[:, :M], self.lam[:, M:]
         self._bmax = self.limits.cfg.steer_rate_max
         self._umax = self.limits.cfg.u_max
+        self._w = -self.limits.y_over_d + 1j * self.limits.x_over_d
+        self._s2 = self.limits.cfg.sigma**2
+        self._gz = np.empty((2 * self.problem.cfg.N, 2))
 
     # ----------------------------------------------------------- ψ and its state gradient
     def _psi(self, c: np.ndarray) -> tuple[float, np.ndarray]:
@@ -95,19 +103,59 @@ class ALOracle:
         psi = float((mp * mp - self._lp * self._lp + mm * mm - self._lm * self._lm).sum())
         return psi / (2.0 * rho), mp - mm
 
-    def state_term(self, Z: np.ndarray) -> tuple[float, np.ndarray]:
-        """(ψ, ∂ψ/∂Z) at Z = (P; V) of x_1..x_N: ∂ψ/∂x_k = Σ_i ∂ψ/∂c_{k,i} ∂c_{k,i}/∂x_k."""
+    def _wheel_terms(self, Z: np.ndarray):
+        """u_i, u̇_i and the pieces of eq. (4) at Z = (P; V), as complex numbers u = u_x + i u_y.
+
+        The hot-path form of :func:`mpc_bench.constraints.steer_rate_terms` (the source,
+        tests/test_pmp_limits.py checks it): u = cos θ e^{iφ} + sin θ w_i with
+        w_i = (−y_i + i x_i)/d_max, so cross(u, u̇) = Im(ū u̇) and |u|² = |u|²; one complex
+        operation replaces two to four real ones on these (N, M) arrays, where numpy's per-call
+        overhead is the cost.
+        """
         N = self.problem.cfg.N
-        X = np.hstack([Z[:N], Z[N:]])
-        c, Jx = self.limits.rates_jacobian(X)
+        dphi, dth = Z[N:, 0:1], Z[N:, 1:2]
+        E = np.exp(1j * Z[:N, 0:1])
+        th = Z[:N, 1:2]
+        ct, st = np.cos(th), np.sin(th)
+        ctE, stE = ct * E, st * E
+        u = ctE + st * self._w  # (N, M)
+        u_p = 1j * ctE  # ∂u/∂φ, (N, 1): the same for every wheel
+        u_t = ct * self._w - stE  # ∂u/∂θ
+        ud = u_p * dphi + u_t * dth  # u̇
+        cu = u.conj()
+        D = u.real * u.real + u.imag * u.imag + self._s2
+        c = (cu * ud).imag / D
+        return c, D, u, cu, u_p, u_t, ud, ctE, stE, dphi, dth
+
+    def rates_z(self, Z: np.ndarray) -> np.ndarray:
+        """c_i(x_k) (N, M) at Z = (P; V) of x_1..x_N."""
+        return self._wheel_terms(Z)[0]
+
+    def state_term(self, Z: np.ndarray) -> tuple[float, np.ndarray]:
+        """(ψ, ∂ψ/∂Z) at Z = (P; V) of x_1..x_N: ∂ψ/∂x_k = Σ_i ∂ψ/∂c_{k,i} ∂c_{k,i}/∂x_k.
+
+        ∂c/∂x as in :meth:`~mpc_bench.constraints.Limits.rates_jacobian`, contracted with ∂ψ/∂c
+        as it is formed: ∂c/∂φ̇ = Im(ū u_φ)/D, ∂c/∂θ̇ = Im(ū u_θ)/D and, for q ∈ {φ, θ},
+        ∂c/∂q = (Im(ū_q u̇ + ū u̇_q) − 2c Re(ū u_q))/D with u_φφ = −cos θ e^{iφ},
+        u_φθ = −i sin θ e^{iφ}, u_θθ = −u.
+        """
+        c, D, u, cu, u_p, u_t, ud, ctE, stE, dphi, dth = self._wheel_terms(Z)
         psi, dc = self._psi(c)
-        gx = np.einsum("nm,nmj->nj", dc, Jx)
-        return psi, np.vstack([gx[:, :2], gx[:, 2:]])
+        a = dc / D
+        cup, cut = cu * u_p, cu * u_t
+        ud_p = -(ctE * dphi + 1j * stE * dth)  # ∂u̇/∂φ
+        ud_t = -(1j * stE * dphi + u * dth)  # ∂u̇/∂θ
+        two_c = 2.0 * c
+        N = self.problem.cfg.N
+        g = self._gz
+        g[:N, 0] = (a * ((u_p.conj() * ud + cu * ud_p).imag - two_c * cup.real)).sum(1)
+        g[:N, 1] = (a * ((u_t.conj() * ud + cu * ud_t).imag - two_c * cut.real)).sum(1)
+        g[N:, 0] = (a * cup.imag).sum(1)
+        g[N:, 1] = (a * cut.imag).sum(1)
+        return psi, g
 
     def rates(self, U: np.ndarray) -> np.ndarray:
-        N = self.problem.cfg.N
-        Z = self.Z0 + self.problem.G @ U
-        return self.limits.rates(np.hstack([Z[:N], Z[N:]]))
+        return self.rates_z(self.Z0 + self.problem.G @ U)
 
     # ----------------------------------------------------------- L_A
     def al_cost_grad(self, U: np.ndarray) -> tuple[float, np.ndarray]:
@@ -136,10 +184,17 @@ class ALOracle:
 class AugmentedLagrangian:
     """The multipliers and penalty of one ``pmp`` controller and their updates (module doc)."""
 
-    def __init__(self, limits: Limits, problem: Problem, rho0: float = AL_PENALTY):
+    def __init__(
+        self,
+        limits: Limits,
+        problem: Problem,
+        rho0: float = AL_PENALTY,
+        rho_max: float = AL_PENALTY_MAX,
+    ):
         self.limits = limits
         self.problem = problem
         self.rho0 = float(rho0)
+        self.rho_max = max(float(rho_max), self.rho0)
         self.reset()
 
     def reset(self) -> None:
@@ -169,7 +224,7 @@ class AugmentedLagrangian:
             "al_lambda_max": float(s.lam.max()),
         }
         if v > AL_VTOL and v > AL_THETA * s.v_prev:
-            s.rho = min(AL_GAMMA * s.rho, AL_PENALTY_MAX)
+            s.rho = min(AL_GAMMA * s.rho, self.rho_max)
         s.v_prev = v
         # stage k of this plan is stage k − 1 of the next one, like U
         s.lam = shift_horizon(lam)
