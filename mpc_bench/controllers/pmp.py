@@ -105,7 +105,7 @@ class PMPController(Controller):
         """One step in numpy: (U, U_warm, J(U_warm), smoothed J(U), iterations, work)."""
         warm = shift_plan(self._U)
         if self._al is not None:  # constraints = limits: L_A on the box (docs/constraints.md)
-            oracle: Any = self._al.oracle(x0, xdot_d)
+            oracle: Any = self._al.oracle(x0, xdot_d, warm)
             d = descend(self.rule, oracle, warm, self.evaluations, project=self._al.project)
         else:
             oracle = ProblemOracle(self.problem, x0, xdot_d)

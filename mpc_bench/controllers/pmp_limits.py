@@ -56,6 +56,9 @@ AL_PENALTY_MAX = 100.0
 AL_GAMMA = 2.0  #: penalty increase factor γ
 AL_THETA = 0.5  #: "not shrunk enough": V above this fraction of the previous step's V
 AL_VTOL = 1e-3  #: violation [rad/s] below which the penalty is left alone
+#: floor on |∂c/∂U| in the row scales [rad/s per rad/s²]: a rate that U hardly moves is not
+#: amplified beyond 1/SCALE_FLOOR
+SCALE_FLOOR = 1e-3
 
 
 def penalty_defaults(rule: str) -> tuple[float, float]:
@@ -82,12 +85,15 @@ class ALOracle:
     xdot_d: np.ndarray
     lam: np.ndarray
     rho: float
+    #: (N, M) row scales s_{k,i} of the normalised constraints s·h (AugmentedLagrangian.scales)
+    scale: np.ndarray
     Z0: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
         self.Z0 = self.problem.free_response(self.x0)
         M = self.limits.M
         self._lp, self._lm = self.lam[:, :M], self.lam[:, M:]
+        self._rs = self.rho * self.scale
         self._bmax = self.limits.cfg.steer_rate_max
         self._umax = self.limits.cfg.u_max
         self._w = -self.limits.y_over_d + 1j * self.limits.x_over_d
@@ -96,12 +102,12 @@ class ALOracle:
 
     # ----------------------------------------------------------- ψ and its state gradient
     def _psi(self, c: np.ndarray) -> tuple[float, np.ndarray]:
-        """(Σ ψ, ∂Σψ/∂c) of the rates c (N, M), PHR form."""
-        rho = self.rho
-        mp = np.maximum(self._lp + rho * (c - self._bmax), 0.0)
-        mm = np.maximum(self._lm + rho * (-c - self._bmax), 0.0)
+        """(Σ ψ, ∂Σψ/∂c) of the rates c (N, M), PHR form on the scaled rows s·h^±."""
+        rs = self._rs
+        mp = np.maximum(self._lp + rs * (c - self._bmax), 0.0)
+        mm = np.maximum(self._lm - rs * (c + self._bmax), 0.0)
         psi = float((mp * mp - self._lp * self._lp + mm * mm - self._lm * self._lm).sum())
-        return psi / (2.0 * rho), mp - mm
+        return psi / (2.0 * self.rho), self.scale * (mp - mm)
 
     def _wheel_terms(self, Z: np.ndarray):
         """u_i, u̇_i and the pieces of eq. (4) at Z = (P; V), as complex numbers u = u_x + i u_y.
@@ -195,15 +201,36 @@ class AugmentedLagrangian:
         self.problem = problem
         self.rho0 = float(rho0)
         self.rho_max = max(float(rho_max), self.rho0)
+        N = problem.cfg.N
+        Gp, Gv = problem.G[:N], problem.G[N:]
+        self._gpp = (Gp * Gp).sum(1)[:, None]
+        self._gpv = (Gp * Gv).sum(1)[:, None]
+        self._gvv = (Gv * Gv).sum(1)[:, None]
         self.reset()
 
     def reset(self) -> None:
         self.state = ALState(np.zeros((self.problem.cfg.N, 2 * self.limits.M)), self.rho0)
 
-    def oracle(self, x0, xdot_d) -> ALOracle:
-        """The oracle of this control step: λ shifted from the last step, ρ."""
+    def scales(self, x0, U) -> np.ndarray:
+        """Row scales s_{k,i} = 1/max(|∂c_{k,i}/∂U|, SCALE_FLOOR) at the plan U, (N, M).
+
+        |∂c_{k,i}/∂U|² = Σ_a c_{p,a}² |G_p,k|² + 2 c_{p,a} c_{v,a} G_p,k·G_v,k + c_{v,a}² |G_v,k|²
+        with c_{p,a}, c_{v,a} the state derivatives of :meth:`Limits.rates_jacobian` and
+        G_p,k, G_v,k the rows of the condensing matrices: exact, without the dense ∂c/∂U.
+        """
+        _, Jx = self.limits.rates_jacobian(self.problem.predict(x0, U)[1:])
+        cp, cv = Jx[..., :2], Jx[..., 2:]
+        n2 = (
+            (cp * cp).sum(-1) * self._gpp + 2.0 * (cp * cv).sum(-1) * self._gpv
+        ) + (cv * cv).sum(-1) * self._gvv
+        return 1.0 / np.maximum(np.sqrt(np.maximum(n2, 0.0)), SCALE_FLOOR)
+
+    def oracle(self, x0, xdot_d, U_warm) -> ALOracle:
+        """The oracle of this control step: λ shifted from the last step, ρ, the row scales at
+        the warm start (fixed for the step, so that L_A is one function during the descent)."""
         s = self.state
-        return ALOracle(self.limits, self.problem, x0, xdot_d, s.lam, s.rho)
+        sc = self.scales(x0, U_warm)
+        return ALOracle(self.limits, self.problem, x0, xdot_d, s.lam, s.rho, sc)
 
     def project(self, U: np.ndarray) -> np.ndarray:
         return self.limits.project_box(U)
@@ -212,8 +239,10 @@ class AugmentedLagrangian:
         """Multiplier and penalty update at the plan U, then the shift; the step's info."""
         s, cfg = self.state, self.limits.cfg
         c = oracle.rates(U)
+        sc = np.hstack([oracle.scale, oracle.scale])
         h = np.hstack([c - cfg.steer_rate_max, -c - cfg.steer_rate_max])
-        lam = np.clip(s.lam + s.rho * h, 0.0, cfg.slack_weight)
+        # the scaled rows' multipliers are λ_c / s: the L1 penalty's bound w_s becomes w_s / s
+        lam = np.minimum(np.maximum(s.lam + s.rho * sc * h, 0.0), cfg.slack_weight / sc)
         excess = np.maximum(np.abs(c) - cfg.steer_rate_max, 0.0)
         v = float(excess.max())
         info = {
