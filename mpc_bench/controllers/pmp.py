@@ -55,14 +55,13 @@ class PMPController(Controller):
         if self.limits is not None:
             if self.backend == "c":
                 raise ConfigError("pmp: constraints = limits needs backend = numpy")
-            from .pmp_limits import AugmentedLagrangian, penalty_defaults
+            from .pmp_limits import AL_PENALTY, AL_PENALTY_MAX, AugmentedLagrangian
 
-            rho0, rho_max = penalty_defaults(self.rule.name)
             self._al = AugmentedLagrangian(
                 self.limits,
                 self.problem,
-                float(self.settings.get("al_penalty", 0.0)) or rho0,
-                float(self.settings.get("al_penalty_max", 0.0)) or rho_max,
+                float(self.settings.get("al_penalty", 0.0)) or AL_PENALTY,
+                float(self.settings.get("al_penalty_max", 0.0)) or AL_PENALTY_MAX,
             )
         # the compiled step (codegen.pmp_step.PMPStepKernel or codegen.pmp_rules.PMPRuleKernel)
         self._kernel: Any = None

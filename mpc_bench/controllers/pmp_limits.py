@@ -61,11 +61,6 @@ AL_VTOL = 1e-3  #: violation [rad/s] below which the penalty is left alone
 SCALE_FLOOR = 1e-3
 
 
-def penalty_defaults(rule: str) -> tuple[float, float]:
-    """(ρ_0, ρ_max) for the step rule ``rule``."""
-    return AL_PENALTY, AL_PENALTY_MAX
-
-
 @dataclass
 class ALState:
     """Multipliers and penalty of the augmented Lagrangian, carried across control steps."""
