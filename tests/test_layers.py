@@ -42,6 +42,7 @@ LOWER_LAYERS: list[tuple[str, ...]] = [
     ("controllers.base",),
     ("controllers.step_rules",),  # the PMP descent loop and its step-width rules
     ("codegen.pmp_rules",),  # the compiled rules take their constants from step_rules
+    ("controllers.pmp_limits",),  # pmp's augmented Lagrangian and projection (constraints=limits)
     ("controllers.pmp", "controllers.sqp", "controllers.ipopt_", "controllers.pf"),
     ("controllers.fatrop_",),  # shares ipopt_'s tolerance profiles and warm-start states
     ("controllers",),  # the registry (imports the controllers lazily, by name)

@@ -215,9 +215,9 @@ class AugmentedLagrangian:
         """
         _, Jx = self.limits.rates_jacobian(self.problem.predict(x0, U)[1:])
         cp, cv = Jx[..., :2], Jx[..., 2:]
-        n2 = (
-            (cp * cp).sum(-1) * self._gpp + 2.0 * (cp * cv).sum(-1) * self._gpv
-        ) + (cv * cv).sum(-1) * self._gvv
+        n2 = ((cp * cp).sum(-1) * self._gpp + 2.0 * (cp * cv).sum(-1) * self._gpv) + (cv * cv).sum(
+            -1
+        ) * self._gvv
         return 1.0 / np.maximum(np.sqrt(np.maximum(n2, 0.0)), SCALE_FLOOR)
 
     def oracle(self, x0, xdot_d, U_warm) -> ALOracle:
