@@ -14,6 +14,7 @@ from dataclasses import dataclass, fields
 from typing import Any
 
 from .constraints import CONSTRAINTS, SLACK_WEIGHT, U_MAX
+from .controllers.pmp_limits import AL_PENALTY, AL_PENALTY_MAX
 from .errors import ConfigError
 from .problem import ProblemConfig
 
@@ -107,20 +108,20 @@ _OTHER = [
     ),
     Setting(
         "al_penalty",
-        0.0,
+        AL_PENALTY,
         "-",
-        "PMP under constraints=limits: initial AL penalty rho_0 (0: 10)",
+        "PMP under constraints=limits: initial augmented-Lagrangian penalty rho_0",
         float,
-        minimum=0.0,
+        positive=True,
         scope="pmp",
     ),
     Setting(
         "al_penalty_max",
-        0.0,
+        AL_PENALTY_MAX,
         "-",
-        "PMP under constraints=limits: cap on the AL penalty rho (0: 100)",
+        "PMP under constraints=limits: cap on the augmented-Lagrangian penalty rho",
         float,
-        minimum=0.0,
+        positive=True,
         scope="pmp",
     ),
     # --- the constrained variant (docs/constraints.md)

@@ -17,6 +17,12 @@ and ``nesterov`` as the C driver of :mod:`~mpc_bench.codegen.pmp_rules`, the loo
 :func:`~.step_rules.descend` with the same arithmetic in the same order (same plans to
 rounding, same evaluation counts); the rule's remembered step stays in the rule object here.
 
+With ``constraints = limits`` (docs/constraints.md, "pmp on the constrained problem") the
+numpy step descends instead on the augmented Lagrangian of the steering-rate limit, every point
+projected onto the box of u, and updates the multipliers once per control step
+(:mod:`.pmp_limits`); the step's violation and multipliers go to ``StepResult.info``.  The
+compiled backend does not implement it (a one-line ConfigError).
+
 Divergence (a non-finite plan, or a cost above ``diverge_factor`` × max(J(warm start), 1)) is
 reported as status ``diverged`` and handled by the defined fallback: the step returns the warm
 start (the shifted previous plan), which is also kept as the next warm start.
@@ -60,8 +66,8 @@ class PMPController(Controller):
             self._al = AugmentedLagrangian(
                 self.limits,
                 self.problem,
-                float(self.settings.get("al_penalty", 0.0)) or AL_PENALTY,
-                float(self.settings.get("al_penalty_max", 0.0)) or AL_PENALTY_MAX,
+                float(self.settings.get("al_penalty", AL_PENALTY)),
+                float(self.settings.get("al_penalty_max", AL_PENALTY_MAX)),
             )
         # the compiled step (codegen.pmp_step.PMPStepKernel or codegen.pmp_rules.PMPRuleKernel)
         self._kernel: Any = None
