@@ -142,13 +142,16 @@ class ALOracle:
         """
         c, D, u, cu, u_p, u_t, ud, ctE, stE, dphi, dth = self._wheel_terms(Z)
         psi, dc = self._psi(c)
+        g = self._gz
+        if not dc.any():  # no row active (most steps): ∂ψ/∂Z = 0, skip the contraction
+            g.fill(0.0)
+            return psi, g
         a = dc / D
         cup, cut = cu * u_p, cu * u_t
         ud_p = -(ctE * dphi + 1j * stE * dth)  # ∂u̇/∂φ
         ud_t = -(1j * stE * dphi + u * dth)  # ∂u̇/∂θ
         two_c = 2.0 * c
         N = self.problem.cfg.N
-        g = self._gz
         g[:N, 0] = (a * ((u_p.conj() * ud + cu * ud_p).imag - two_c * cup.real)).sum(1)
         g[:N, 1] = (a * ((u_t.conj() * ud + cu * ud_t).imag - two_c * cut.real)).sum(1)
         g[N:, 0] = (a * cup.imag).sum(1)
