@@ -10,26 +10,30 @@ The paper's descent (eq. 23-24) extended GRAMPC-style to the limits of
   is actually taken;
 - the **steering-rate limit** |c_i(x_k)| ≤ β̇_max by an augmented Lagrangian in
   Powell-Hestenes-Rockafellar form.  The two inequalities of a row (k, i),
-  h⁺ = c − β̇_max ≤ 0 and h⁻ = −c − β̇_max ≤ 0, carry multipliers λ⁺, λ⁻ ≥ 0 and share the
-  penalty ρ:
+  h⁺ = c − β̇_max ≤ 0 and h⁻ = −c − β̇_max ≤ 0, scaled by s_{k,i} = 1/|∂c_{k,i}/∂U| (at the
+  step's warm start, :meth:`AugmentedLagrangian.scales`), carry multipliers λ⁺, λ⁻ ≥ 0 and
+  share the penalty ρ:
 
-      L_A(U) = J(U) + Σ_{k,i,±} ψ(h^±_{k,i}; λ^±_{k,i}, ρ),
+      L_A(U) = J(U) + Σ_{k,i,±} ψ(s_{k,i} h^±_{k,i}; λ^±_{k,i}, ρ),
       ψ(h; λ, ρ) = (max(0, λ + ρh)² − λ²) / (2ρ),       ∂ψ/∂h = max(0, λ + ρh).
 
-  Its gradient goes through the condensed costate sum (docs/problem.md): with
-  ∂ψ/∂c = max(0, λ⁺ + ρh⁺) − max(0, λ⁻ + ρh⁻) (N, M) and ∂c/∂x (N, M, 4) of
+  The scaling makes the penalty's curvature ρ per active row wherever the row sits: unscaled,
+  ρ|∂c/∂U|² is largest next to a singular region, exactly where the limit binds.  The gradient
+  goes through the condensed costate sum (docs/problem.md): with
+  ∂ψ/∂c = s·(max(0, λ⁺ + ρsh⁺) − max(0, λ⁻ + ρsh⁻)) (N, M) and ∂c/∂x (N, M, 4) as in
   :meth:`~mpc_bench.constraints.Limits.rates_jacobian`, the state gradient
   ∂ψ/∂x_k = Σ_i ∂ψ/∂c_{k,i} ∂c_{k,i}/∂x_k is added to ∇_Z ℓ before the product Gᵀ·gz
   (:meth:`~mpc_bench.problem.Problem.cost_grad_z`'s ``state_term``), never the dense ∂c/∂U.
 
 Real-time iteration: per control step the rule's inner descent on L_A (the whole budget of
-gradient evaluations, λ and ρ fixed), then one first-order multiplier update at the plan U,
+gradient evaluations, λ, ρ and s fixed), then one first-order multiplier update at the plan U,
 
-    λ^± ← min(w_s, max(0, λ^± + ρ h^±(U))),
+    λ^± ← min(w_s / s, max(0, λ^± + ρ s h^±(U))),
 
-capped at the slack weight w_s (the exact L1 penalty's multipliers lie in [0, w_s], so a
-state beyond the limit that no input can cure does not wind the multipliers up without bound),
-and the penalty update on the plan's violation V = max_{k,i} max(0, |c| − β̇_max):
+capped so that the rate's own multiplier s·λ stays at most the slack weight w_s (the exact L1
+penalty's multipliers lie in [0, w_s], so a state beyond the limit that no input can cure does
+not wind the multipliers up without bound), and the penalty update on the plan's violation
+V = max_{k,i} max(0, |c| − β̇_max):
 
     ρ ← min(γ ρ, ρ_max)   if V > V_tol and V > θ V_prev,
 
@@ -46,12 +50,12 @@ import numpy as np
 from ..constraints import Limits
 from ..problem import Problem, shift_horizon
 
-#: initial penalty ρ_0 [cost per (rad/s)²]: stiff enough that the first control steps already
-#: push the rates towards the limit, soft enough that ρ·|∂c/∂U|² stays inside the fixed rule's
-#: stable range 2/K (docs/constraints.md)
+#: initial penalty ρ_0 [cost per (rad/s²)² of the scaled rows]: of the order of J's own
+#: curvature in U (eigenvalues about 10-20), so that the first steps at the limit already bend
+#: the plan without dwarfing the tracking terms (docs/constraints.md)
 AL_PENALTY = 10.0
-#: cap on ρ: beyond it the AL curvature would make the paper's fixed K unstable; exactness comes
-#: from the multipliers, not from ρ → ∞
+#: cap on ρ: the line-search rules' steps shrink as 1/ρ; exactness comes from the multipliers,
+#: not from ρ → ∞ (measured against a plain quadratic penalty in docs/constraints.md)
 AL_PENALTY_MAX = 100.0
 AL_GAMMA = 2.0  #: penalty increase factor γ
 AL_THETA = 0.5  #: "not shrunk enough": V above this fraction of the previous step's V
