@@ -14,6 +14,7 @@ from dataclasses import dataclass, fields
 from typing import Any
 
 from .constraints import CONSTRAINTS, SLACK_WEIGHT, U_MAX
+from .controllers.pmp_limits import AL_PENALTY, AL_PENALTY_MAX
 from .errors import ConfigError
 from .problem import ProblemConfig
 
@@ -101,6 +102,24 @@ _OTHER = [
         1e3,
         "-",
         "PMP: cost above this times max(J(warm start), 1) counts as divergence",
+        float,
+        positive=True,
+        scope="pmp",
+    ),
+    Setting(
+        "al_penalty",
+        AL_PENALTY,
+        "-",
+        "PMP under constraints=limits: initial augmented-Lagrangian penalty rho_0",
+        float,
+        positive=True,
+        scope="pmp",
+    ),
+    Setting(
+        "al_penalty_max",
+        AL_PENALTY_MAX,
+        "-",
+        "PMP under constraints=limits: cap on the augmented-Lagrangian penalty rho",
         float,
         positive=True,
         scope="pmp",

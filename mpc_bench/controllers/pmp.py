@@ -17,6 +17,12 @@ and ``nesterov`` as the C driver of :mod:`~mpc_bench.codegen.pmp_rules`, the loo
 :func:`~.step_rules.descend` with the same arithmetic in the same order (same plans to
 rounding, same evaluation counts); the rule's remembered step stays in the rule object here.
 
+With ``constraints = limits`` (docs/constraints.md, "pmp on the constrained problem") the
+numpy step descends instead on the augmented Lagrangian of the steering-rate limit, every point
+projected onto the box of u, and updates the multipliers once per control step
+(:mod:`.pmp_limits`); the step's violation and multipliers go to ``StepResult.info``.  The
+compiled backend does not implement it (a one-line ConfigError).
+
 Divergence (a non-finite plan, or a cost above ``diverge_factor`` × max(J(warm start), 1)) is
 reported as status ``diverged`` and handled by the defined fallback: the step returns the warm
 start (the shifted previous plan), which is also kept as the next warm start.
@@ -29,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import ConfigError
 from .base import Controller, StepResult, shift_plan
 from .step_rules import ProblemOracle, descend, make_rule
 
@@ -38,7 +45,7 @@ class PMPController(Controller):
     description = (
         "the paper's hand-written PMP gradient descent (eq. 23-24), fixed K and iterations"
     )
-    scopes = ("pmp", "backend")
+    scopes = ("pmp", "backend", "limits")
 
     def _build(self) -> None:
         self.K = float(self.settings["K"])
@@ -49,6 +56,19 @@ class PMPController(Controller):
         self.diverge_factor = float(self.settings["diverge_factor"])
         self.rule = make_rule(str(self.settings.get("step", "fixed")), self.K)
         self.backend = str(self.settings["backend"])
+        # constraints = limits: projection and augmented Lagrangian, numpy only (.pmp_limits)
+        self._al: Any = None
+        if self.limits is not None:
+            if self.backend == "c":
+                raise ConfigError("pmp: constraints = limits needs backend = numpy")
+            from .pmp_limits import AL_PENALTY, AL_PENALTY_MAX, AugmentedLagrangian
+
+            self._al = AugmentedLagrangian(
+                self.limits,
+                self.problem,
+                float(self.settings.get("al_penalty", AL_PENALTY)),
+                float(self.settings.get("al_penalty_max", AL_PENALTY_MAX)),
+            )
         # the compiled step (codegen.pmp_step.PMPStepKernel or codegen.pmp_rules.PMPRuleKernel)
         self._kernel: Any = None
         if self.backend == "c":
@@ -69,6 +89,8 @@ class PMPController(Controller):
     def _reset(self) -> None:
         self._U = np.zeros((self.cfg.N, 2))
         self.rule.reset()
+        if self._al is not None:
+            self._al.reset()
 
     def _solve(self, x0, target, xdot_d) -> StepResult:
         if self._kernel is not None:
@@ -87,9 +109,16 @@ class PMPController(Controller):
     def _descend(self, x0, xdot_d):
         """One step in numpy: (U, U_warm, J(U_warm), smoothed J(U), iterations, work)."""
         warm = shift_plan(self._U)
-        d = descend(self.rule, ProblemOracle(self.problem, x0, xdot_d), warm, self.evaluations)
+        if self._al is not None:  # constraints = limits: L_A on the box (docs/constraints.md)
+            oracle: Any = self._al.oracle(x0, xdot_d, warm)
+            d = descend(self.rule, oracle, warm, self.evaluations, project=self._al.project)
+        else:
+            oracle = ProblemOracle(self.problem, x0, xdot_d)
+            d = descend(self.rule, oracle, warm, self.evaluations)
         iterations = self.evaluations if self.rule.name == "fixed" else d.steps
         work = {"evaluations": d.grad_evals, "cost_evaluations": d.cost_evals}
+        if self._al is not None:
+            work.update(self._al.update(oracle, d.U))
         return d.U, warm, d.J_start, self.smoothed_cost(x0, xdot_d, d.U), iterations, work
 
     def _compiled(self, x0, xdot_d):
