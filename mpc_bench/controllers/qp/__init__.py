@@ -4,6 +4,7 @@ Every backend implements the one protocol :class:`~.base.QPBackend`, built for o
 
     backend = make_qp_backend(name, n)
     res = backend.solve(P, q)        # min ½dᵀPd + qᵀd, optional lb/ub on d: a QPResult
+    res = backend.solve(P, q, lb, ub, A=A, l=l, u=u, initvals=d0)   # general rows l ≤ Ad ≤ u
     res.x, res.ok, res.solver_time_s, res.iterations, res.status
     backend.reset()                  # forget any warm start (start of a run)
 
@@ -11,8 +12,9 @@ with P dense and symmetric (n, n), ``ok`` False when the backend did not solve t
 ``solver_time_s`` the backend-reported time of that solve (nan where none is reported) and
 ``iterations`` None where the backend reports none (:class:`~.base.QPResult`).
 
-``osqp`` is OSQP used directly (one persistent solver, ``update()`` per QP); the others go
-through qpsolvers.  A backend that is not installed is "unavailable, install X", never an
+``osqp`` is OSQP used directly (one persistent solver, ``update()`` per QP; with general rows
+built as ``make_qp_backend("osqp", n, A_pattern=mask, P_pattern=mask)``, which fixes their
+sparsity pattern); the others go through qpsolvers (which accept and ignore the patterns).  A backend that is not installed is "unavailable, install X", never an
 ImportError: only :func:`make_qp_backend` raises, with :class:`~mpc_bench.errors.SolverNotFound`
 and one line.
 """
@@ -27,8 +29,12 @@ from .base import QPBackend, QPResult
 
 
 def _osqp_factory(n: int, **opts):
-    from .osqp_ import OSQPBackend
+    from .osqp_ import OSQPBackend, OSQPConstrainedBackend
 
+    if opts.get("A_pattern") is not None:  # general rows: the constrained persistent solver
+        return OSQPConstrainedBackend(n, **opts)
+    opts.pop("A_pattern", None)
+    opts.pop("P_pattern", None)
     return OSQPBackend(n, **opts)
 
 

@@ -123,7 +123,11 @@ class OSQPBackend:
         need = ("update_data_vec", "update_data_mat", "solve", "info", "solution")
         self._ext = ext if all(hasattr(ext, a) for a in need) else None
 
-    def solve(self, P, q, lb=None, ub=None) -> QPResult:
+    def solve(self, P, q, lb=None, ub=None, A=None, l=None, u=None, initvals=None) -> QPResult:
+        # general rows need the constrained solver's pattern (OSQPConstrainedBackend); the
+        # warm start is OSQP's own (the previous QP's primal and dual), so initvals is unused
+        if A is not None:
+            raise ValueError("this OSQP backend has no general rows; build it with A_pattern")
         s = self._solver
         np.take(P, self._flat, out=self._Px)
         if lb is not None or ub is not None:
@@ -155,4 +159,109 @@ class OSQPBackend:
         ok = info.status_val in self._status_ok and bool(np.isfinite(x).all())
         return QPResult(
             x, ok, (t if math.isfinite(t) else math.nan), int(info.iter), str(info.status)
+        )
+
+
+#: settings of the constrained solver (general rows l ≤ A d ≤ u, docs/constraints.md): OSQP's
+#: defaults for over-relaxation and scaling, which the active rows need (unlike the loose rows
+#: above), polishing on (it makes the active set exact; with the slack bounds s ≥ 0 some row is
+#: always active, so the "Polishing not needed" line is never printed), and the fixed
+#: ρ-adaptation interval for determinism
+CONSTRAINED_SETTINGS = {
+    "verbose": False,
+    "eps_abs": 1e-8,
+    "eps_rel": 1e-8,
+    "polishing": True,
+    "polish_refine_iter": 5,
+    "warm_starting": True,
+    "adaptive_rho": True,
+    "adaptive_rho_interval": 25,
+    "check_termination": 5,
+    "max_iter": 10000,
+}
+
+
+def _csc_pattern(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(row indices, column indices, indptr) of a boolean mask's nonzeros in CSC order."""
+    cols, rows = np.nonzero(mask.T)  # column-major: by column, rows ascending
+    indptr = np.concatenate([[0], np.cumsum(mask.sum(axis=0))]).astype(np.int32)
+    return rows.astype(np.int32), cols.astype(np.int32), indptr
+
+
+class OSQPConstrainedBackend:
+    """Persistent OSQP for the constrained step QP: min ½dᵀPd + qᵀd, l ≤ A d ≤ u, lb ≤ d ≤ ub.
+
+    OSQP's constraint matrix is [A; I] on a pattern fixed at construction (``A_pattern``, an
+    (m, n) boolean mask; the identity rows carry the bounds), P's on ``P_pattern`` (upper
+    triangle used).  Each QP writes new values into both patterns (``update(Px, Ax, q, l, u)``,
+    the values taken from the dense matrices by precomputed ``np.take`` indices), so the solver
+    is set up once and every QP warm starts from the previous primal-dual pair.  Entries of the
+    dense P or A outside the patterns are ignored (the caller's patterns are structural).
+    """
+
+    name = "osqp"
+
+    def __init__(self, n: int, A_pattern, P_pattern=None, P0=None, **settings):
+        import osqp
+        import scipy.sparse as sp
+
+        self.n = n
+        A_mask = np.asarray(A_pattern, dtype=bool)
+        self.m = A_mask.shape[0]
+        if A_mask.shape != (self.m, n):
+            raise ValueError(f"A_pattern has shape {A_mask.shape}, expected (m, {n})")
+        P_mask = np.ones((n, n), bool) if P_pattern is None else np.asarray(P_pattern, bool)
+        P_mask = np.triu(P_mask | np.eye(n, dtype=bool))
+        self._status_ok = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+        opts = dict(CONSTRAINED_SETTINGS)
+        opts.update(settings)
+        self.settings = opts
+        pr, pc, pptr = _csc_pattern(P_mask)
+        self._P_take = (pr.astype(np.intp) * n + pc).astype(np.intp)
+        full = np.vstack([A_mask, np.eye(n, dtype=bool)])
+        ar, ac, aptr = _csc_pattern(full)
+        a_rows = ar < self.m
+        # values of the A part from the dense A (row-major flat index); the identity rows are 1
+        self._A_take = (ar[a_rows].astype(np.intp) * n + ac[a_rows]).astype(np.intp)
+        self._A_slot = np.nonzero(a_rows)[0]
+        self._Ax = np.ones(ar.size)
+        self._Px = np.empty(pr.size)
+        P0 = np.eye(n) if P0 is None else np.asarray(P0, dtype=float)
+        np.take(P0, self._P_take, out=self._Px)
+        self._P = sp.csc_matrix((self._Px.copy(), pr, pptr), shape=(n, n))
+        self._A = sp.csc_matrix((self._Ax.copy(), ar, aptr), shape=(self.m + n, n))
+        self._l = np.full(self.m + n, -np.inf)
+        self._u = np.full(self.m + n, np.inf)
+        self._osqp = osqp
+        self.reset()
+
+    def reset(self) -> None:
+        """A fresh solver: no warm start, ρ at its initial value (a run repeats bit for bit)."""
+        self._solver = self._osqp.OSQP()
+        self._solver.setup(self._P, np.zeros(self.n), self._A, self._l, self._u, **self.settings)
+        self.last_info = None
+
+    def solve(self, P, q, lb=None, ub=None, A=None, l=None, u=None, initvals=None) -> QPResult:
+        m, n = self.m, self.n
+        np.take(np.asarray(P, float), self._P_take, out=self._Px)
+        if A is not None:
+            self._Ax[self._A_slot] = np.take(np.asarray(A, float), self._A_take)
+        self._l[:m] = -np.inf if l is None else l
+        self._u[:m] = np.inf if u is None else u
+        self._l[m:] = -np.inf if lb is None else lb
+        self._u[m:] = np.inf if ub is None else ub
+        s = self._solver
+        s.update(q=np.asarray(q, float), l=self._l, u=self._u, Px=self._Px, Ax=self._Ax)
+        res = s.solve(raise_error=False)
+        info = res.info
+        x = np.array(res.x, dtype=float)
+        self.last_info = info
+        t = info.update_time + info.solve_time + info.polish_time
+        ok = info.status_val in self._status_ok and bool(np.isfinite(x).all())
+        return QPResult(
+            x if ok else np.full(n, np.nan),
+            ok,
+            (t if math.isfinite(t) else math.nan),
+            int(info.iter),
+            str(info.status),
         )

@@ -13,7 +13,10 @@ qpsolvers builds a fresh solver object on every call, so there is no persistent 
   banner from C++ at the first ``Highs()`` construction of a process, whatever the options; the
   backend swallows it at build time by constructing one instance with file descriptor 1
   redirected to /dev/null (never in the per-step path);
-- constraints: the step QP has none, but clarabel (and mosek, scs) hand unconstrained QPs to
+- general rows l ≤ A d ≤ u (the constrained variant, docs/constraints.md) become qpsolvers'
+  G d ≤ h (:func:`_as_inequalities`), dense or CSC as P; ``initvals`` is handed on (qpsolvers
+  passes it to the solvers that take a primal warm start and ignores it for the others);
+- constraints: the unconstrained step QP has none, but clarabel (and mosek, scs) hand unconstrained QPs to
   SciPy's LSQR instead of solving them, so every backend gets the trivial box |d| ≤ ``BOX``
   (1e4 rad/s², far above any step the SQP takes) unless the caller passes bounds.
 
@@ -86,9 +89,11 @@ class QPSolversBackend:
     symmetric (n, n) matrix.
     """
 
-    def __init__(self, name: str, n: int, **options):
+    def __init__(self, name: str, n: int, A_pattern=None, P_pattern=None, **options):
         import qpsolvers
 
+        # the patterns are for a persistent solver; qpsolvers builds a fresh one per call
+        del A_pattern, P_pattern
         self._qpsolvers = qpsolvers
         self.name = name
         self.n = n
@@ -108,7 +113,7 @@ class QPSolversBackend:
     def reset(self) -> None:
         """Nothing to forget: qpsolvers builds a fresh solver on every call."""
 
-    def solve(self, P, q, lb=None, ub=None) -> QPResult:
+    def solve(self, P, q, lb=None, ub=None, A=None, l=None, u=None, initvals=None) -> QPResult:
         P = np.asarray(P, dtype=float)
         if self.dense:
             Pm = P
@@ -117,17 +122,26 @@ class QPSolversBackend:
             Pm = self._sp.csc_matrix(
                 (P.ravel().copy(), self._indices, self._indptr), shape=(self.n, self.n)
             )
+        G = h = None
+        if A is not None:
+            G, h = _as_inequalities(np.asarray(A, float), l, u)
+            if not self.dense:
+                G = self._sp.csc_matrix(G)
         problem = self._qpsolvers.Problem(
             Pm,
             np.asarray(q, dtype=float),
+            G=G,
+            h=h,
             lb=self._lb if lb is None else np.asarray(lb, float),
             ub=self._ub if ub is None else np.asarray(ub, float),
         )
+        kw = {} if initvals is None else {"initvals": np.asarray(initvals, float)}
         with warnings.catch_warnings():
-            # qpsolvers warns on every non-optimal exit; the caller records the failure
+            # qpsolvers warns on every non-optimal exit (and where a solver ignores initvals);
+            # the caller records the failure
             warnings.simplefilter("ignore")
             sol = self._qpsolvers.solve_problem(
-                problem, solver=self.solver, verbose=False, **self.options
+                problem, solver=self.solver, verbose=False, **kw, **self.options
             )
         x = sol.x
         ok = bool(sol.found) and x is not None and bool(np.isfinite(x).all())
@@ -137,6 +151,16 @@ class QPSolversBackend:
         return QPResult(
             np.array(x, dtype=float) if ok else np.full(self.n, np.nan), ok, t, iterations, status
         )
+
+
+def _as_inequalities(A: np.ndarray, l, u) -> tuple[np.ndarray, np.ndarray]:
+    """l ≤ A d ≤ u as G d ≤ h (qpsolvers' form): the rows with a finite upper side, then the
+    negated rows with a finite lower side (a row with both sides finite gives two)."""
+    m = A.shape[0]
+    lo = np.full(m, -np.inf) if l is None else np.asarray(l, float)
+    hi = np.full(m, np.inf) if u is None else np.asarray(u, float)
+    up, dn = np.isfinite(hi), np.isfinite(lo)
+    return np.vstack([A[up], -A[dn]]), np.concatenate([hi[up], -lo[dn]])
 
 
 def _reported(extras: dict, found: bool) -> tuple[int | None, str]:
