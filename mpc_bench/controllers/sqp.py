@@ -59,7 +59,7 @@ import numpy as np
 from ..errors import ConfigError
 from ..problem import wrap_fast
 from .base import Controller, StepResult, shift_plan
-from .qp import DEFAULT_BACKEND, make_qp_backend, qp_backend_missing
+from .qp import DEFAULT_BACKEND, StepQP, make_qp_backend, qp_backend_missing
 
 #: Armijo sufficient-decrease constant and the cap on step halvings of the line search
 ARMIJO_C = 1e-4
@@ -68,6 +68,13 @@ MAX_HALVINGS = 20
 TOL = 1e-9
 #: a predicted decrease ∇Jᵀd below ROUNDING·|J| cannot be seen by the line search (float64)
 ROUNDING = 1e3 * np.finfo(float).eps
+#: curvature ε of the slack block of the constrained QP's Hessian, P = diag(H, ε I): the exact
+#: model has none (the slack enters linearly), but quadprog and daqp need a positive definite P;
+#: ε s² / 2 moves a multiplier by ε s, against w_s = 1e4 nothing (docs/constraints.md)
+SLACK_REG = 1e-6
+#: finite upper bound on each slack [rad/s] (several solvers turn infinite bounds into rows);
+#: never binds: |c| ≤ |u̇|/(2σ) is a few hundred rad/s at most
+SLACK_MAX = 1e6
 #: up to this horizon the stage-Hessian map is one precomputed (3N × 4N²) matrix (N = 40: 15 MB)
 DENSE_MAP_MAX_N = 40
 
@@ -75,7 +82,7 @@ DENSE_MAP_MAX_N = 40
 class SQPController(Controller):
     name = "sqp"
     description = "SQP to convergence on the smoothed cost (Gauss-Newton/PSD potential Hessian)"
-    scopes = ("sqp", "backend")
+    scopes = ("sqp", "backend", "limits")
     #: one QP per step (real-time iteration) instead of iterating to convergence
     rti = False
 
@@ -127,12 +134,53 @@ class SQPController(Controller):
             self._M = np.empty((3 * N, N))  # [G_pᵀ diag(h00); G_pᵀ diag(h01); G_pᵀ diag(h11)]
             self._Hm = np.empty((3 * N, N))  # self._M @ G_p
         self._kernel = None
+        #: when a list, every constrained step QP is appended to it (copies): qp_compare's tap
+        self.qp_log: list[StepQP] | None = None
         if self.settings["backend"] == "c":
+            if self.limits is not None:
+                raise ConfigError(
+                    "backend=c solves the unconstrained problem only; "
+                    "use --set backend=numpy with constraints=limits"
+                )
             self._kernel = self._build_kernel()
             self.qp = None
             return
+        if self.limits is not None:
+            self._build_limits()
+            return
         kwargs = {"P0": self._Hq} if self.backend_name == "osqp" else {}
         self.qp = make_qp_backend(self.backend_name, self.n, **kwargs)
+
+    def _build_limits(self) -> None:
+        """The constrained step QP's constant parts (module docstring, "Under limits")."""
+        lim = self.limits
+        assert lim is not None
+        N, M = self.cfg.N, lim.M
+        mn = M * N
+        self.n_qp = self.n + mn
+        # structural nonzeros of ∂c_{k,i}/∂U[j, a]: row k of G_p or G_v nonzero at column j
+        # (the plan is causal), the same for both axes and every wheel
+        G = self._G
+        stage = (G[:N] != 0) | (G[N:] != 0)  # (N, N): stage k+1 depends on u_j
+        Ac = np.repeat(np.tile(stage, (1, 2)), M, axis=0)  # rows k·M + i, columns a·N + j
+        eye = np.eye(mn, dtype=bool)
+        self._A_pattern = np.vstack([np.hstack([Ac, eye]), np.hstack([Ac, eye])])
+        P_pattern = np.zeros((self.n_qp, self.n_qp), bool)
+        P_pattern[: self.n, : self.n] = True
+        P_pattern[self.n :, self.n :] = eye
+        self._Pc = np.zeros((self.n_qp, self.n_qp))
+        self._Pc[self.n :, self.n :] = SLACK_REG * np.eye(mn)
+        self._Ac = np.zeros((2 * mn, self.n_qp))
+        self._Ac[:mn, self.n :] = -np.eye(mn)
+        self._Ac[mn:, self.n :] = np.eye(mn)
+        self._qc = np.empty(self.n_qp)
+        self._qc[self.n :] = lim.cfg.slack_weight
+        self._lc = np.full(2 * mn, -np.inf)
+        self._uc = np.full(2 * mn, np.inf)
+        self._lbc = np.zeros(self.n_qp)
+        self._ubc = np.full(self.n_qp, SLACK_MAX)
+        kwargs = {"A_pattern": self._A_pattern, "P_pattern": P_pattern}
+        self.qp = make_qp_backend(self.backend_name, self.n_qp, **kwargs)
 
     def _build_kernel(self):
         if self.hessian != "psd":
@@ -242,6 +290,8 @@ class SQPController(Controller):
     def _solve(self, x0, target, xdot_d) -> StepResult:
         if self._kernel is not None:
             return self._solve_compiled(x0, xdot_d)
+        if self.limits is not None:
+            return self._solve_limits(x0, xdot_d)
         qp = self.qp
         assert qp is not None  # backend=numpy builds a QP backend
         pr = self.eval_problem
@@ -254,23 +304,28 @@ class SQPController(Controller):
         solver_time = 0.0
         timed = False
         qp_iterations = None  # stays None with a backend that reports no iteration count
+        qp_status = ""
         halvings = 0
         status = "max_iter"
         it = 0
+        n_qp = 0
         for it in range(1, self.max_iter + 1):
             if not self.rti and float(np.abs(g).max()) <= TOL * max(1.0, abs(J)):
                 status, it = "ok", it - 1
                 break
             H = self.qp_hessian(U, Z0)
             q.reshape(2, N).T[:] = g
+            n_qp += 1
             try:
                 res = qp.solve(H, q)
             except Exception as exc:  # a backend must never take the run down (docs/faults.md)
                 d, ok, t = None, False, math.nan
                 err = f"{type(exc).__name__}: {exc}"
+                qp_status = "raised"
             else:
                 d, ok, t = res.x, res.ok, res.solver_time_s
                 err = "" if ok else f"QP backend reported failure ({res.status})"
+                qp_status = res.status
                 if res.iterations is not None:
                     qp_iterations = (qp_iterations or 0) + res.iterations
             if math.isfinite(t):
@@ -279,7 +334,11 @@ class SQPController(Controller):
             if ok and d is not None and not np.isfinite(d).all():
                 ok, err = False, "QP backend returned non-finite values"
             if not ok or d is None:
-                return self._failed(x0, xdot_d, warm, it, solver_time if timed else math.nan, err)
+                stats = _qp_stats(it, 1, qp_iterations, solver_time if timed else math.nan)
+                stats["qp_status"] = qp_status
+                return self._failed(
+                    x0, xdot_d, warm, it, solver_time if timed else math.nan, err, stats
+                )
             D = d.reshape(2, N).T  # vec(U) is axis-major: a view, no copy
             slope = float(q @ d)  # directional derivative ∇Jᵀd (< 0 for a descent step)
             alpha, accepted = 1.0, False
@@ -311,6 +370,15 @@ class SQPController(Controller):
                 status = "ok"
                 break
         self._U = U
+        info = {
+            "qp_backend": self.backend_name,
+            "hessian": self.hessian,
+            "halvings": halvings,
+            # ∞-norm of ∇J at the returned plan (converged sqp) or at the warm start (rti)
+            "grad_inf": float(np.abs(g).max()),
+        }
+        info.update(_qp_stats(n_qp, 0, qp_iterations, solver_time if timed else math.nan))
+        info["qp_status"] = qp_status
         return self.plan_result(
             x0,
             xdot_d,
@@ -319,14 +387,169 @@ class SQPController(Controller):
             it,
             cost=J,
             solver_time_s=solver_time if timed else math.nan,
-            info={
-                "qp_backend": self.backend_name,
-                "hessian": self.hessian,
-                "halvings": halvings,
-                "qp_iterations": qp_iterations,  # summed over the step's QPs, as reported
-                # ∞-norm of ∇J at the returned plan (converged sqp) or at the warm start (rti)
-                "grad_inf": float(np.abs(g).max()),
-            },
+            info=info,
+        )
+
+    # ---------------------------------------------------------------- step under limits
+    def constrained_qp(self, U, Z0, g, c, JU) -> StepQP:
+        """The step QP of docs/constraints.md at the plan U, in z = (vec ΔU (2N, axis-major),
+        s (MN, row k·M + i)):
+
+            min ½ zᵀ diag(H, εI) z + ∇Jᵀ ΔU + w_s Σ s
+            s.t. A_c ΔU − s ≤ β̇_max − c,   A_c ΔU + s ≥ −β̇_max − c,      (2MN rows)
+                 −u_max − U ≤ ΔU ≤ u_max − U,   0 ≤ s ≤ SLACK_MAX,
+
+        A_c = ∂c/∂U reshaped to (MN, 2N), c the rates of U (:meth:`Limits.jacobian_u`).  The
+        primal warm start is ΔU = 0, s = max(0, |c| − β̇_max): feasible, with the merit's value.
+        The arrays are the controller's buffers (copy to keep them)."""
+        lim = self.limits
+        assert lim is not None
+        n, N, M = self.n, self.cfg.N, lim.M
+        mn = M * N
+        P = self._Pc
+        P[:n, :n] = self.qp_hessian(U, Z0)
+        q = self._qc
+        q[:n].reshape(2, N).T[:] = g
+        Ac = JU.transpose(0, 1, 3, 2).reshape(mn, n)
+        A = self._Ac
+        A[:mn, :n] = Ac
+        A[mn:, :n] = Ac
+        cv = c.reshape(mn)
+        beta = lim.cfg.steer_rate_max
+        self._uc[:mn] = beta - cv
+        self._lc[mn:] = -beta - cv
+        umax = lim.cfg.u_max
+        lb, ub = self._lbc, self._ubc
+        uv = U.T.reshape(n)
+        lb[:n] = -umax - uv
+        ub[:n] = umax - uv
+        z0 = np.zeros(self.n_qp)
+        z0[n:] = lim.excess(cv)
+        return StepQP(P, q, lb, ub, A, self._lc, self._uc, z0)
+
+    def _merit_terms(self, x0, U):
+        """(c, ∂c/∂U, w_s Σ excess(c)) of the plan U (docs/constraints.md, Φ = J + the last)."""
+        lim = self.limits
+        assert lim is not None
+        c, JU = lim.jacobian_u(x0, U)
+        return c, JU, lim.cfg.slack_weight * float(lim.excess(c).sum())
+
+    def _penalty(self, Z0, U) -> float:
+        """w_s Σ excess(c) of the plan U from the free response (no Jacobian: line search)."""
+        lim = self.limits
+        assert lim is not None
+        N = self.cfg.N
+        Z = Z0 + self._G @ U
+        X = np.hstack([Z[:N], Z[N:]])
+        return lim.cfg.slack_weight * float(lim.excess(lim.rates(X)).sum())
+
+    def _solve_limits(self, x0, xdot_d) -> StepResult:
+        """One step under ``constraints=limits`` (module docstring, "Under limits")."""
+        qp = self.qp
+        lim = self.limits
+        assert qp is not None and lim is not None
+        pr = self.eval_problem
+        N, n = self.cfg.N, self.n
+        warm = lim.project_box(shift_plan(self._U))
+        Z0 = pr.free_response(x0)
+        U = warm
+        J, g = pr.cost_grad_z(Z0, xdot_d, U)
+        c, JU, pen = self._merit_terms(x0, U)
+        phi = J + pen
+        solver_time, timed = 0.0, False
+        qp_iterations = None
+        qp_status = ""
+        halvings = n_qp = it = 0
+        pred = math.nan
+        status = "max_iter"
+        ws = lim.cfg.slack_weight
+        for it in range(1, self.max_iter + 1):
+            qpd = self.constrained_qp(U, Z0, g, c, JU)
+            if self.qp_log is not None:
+                self.qp_log.append(qpd.copy())
+            n_qp += 1
+            try:
+                res = qp.solve(
+                    qpd.P, qpd.q, qpd.lb, qpd.ub, A=qpd.A, l=qpd.l, u=qpd.u, initvals=qpd.initvals
+                )
+            except Exception as exc:  # a backend must never take the run down (docs/faults.md)
+                z, ok, t = None, False, math.nan
+                err, qp_status = f"{type(exc).__name__}: {exc}", "raised"
+            else:
+                z, ok, t = res.x, res.ok, res.solver_time_s
+                err = "" if ok else f"QP backend reported failure ({res.status})"
+                qp_status = res.status
+                if res.iterations is not None:
+                    qp_iterations = (qp_iterations or 0) + res.iterations
+            if math.isfinite(t):
+                solver_time += t
+                timed = True
+            if ok and z is not None and not np.isfinite(z).all():
+                ok, err = False, "QP backend returned non-finite values"
+            if not ok or z is None:
+                stats = _qp_stats(n_qp, 1, qp_iterations, solver_time if timed else math.nan)
+                stats["qp_status"] = qp_status
+                return self._failed(
+                    x0, xdot_d, warm, it, solver_time if timed else math.nan, err, stats
+                )
+            d = z[:n]
+            # the box holds for every α in [0, 1] (convexity); clip the QP's tolerance-level
+            # excess so that the plan never leaves it
+            D = lim.project_box(U + d.reshape(2, N).T) - U
+            d = D.T.reshape(n)
+            # Δ = −(∇Jᵀd + w_s Σ[e(c + A_c d) − e(c)]): the decrease of the linearised L1 merit,
+            # ≥ ½ dᵀHd for the exact QP minimiser, and −Δ bounds the directional derivative of Φ
+            # (e convex), so Armijo on Φ(U + αd) ≤ Φ − η α Δ is the exact-penalty line search
+            c_lin = c.reshape(-1) + qpd.A[: c.size, :n] @ d
+            pred = -(float(qpd.q[:n] @ d) + ws * float((lim.excess(c_lin).sum() - lim.excess(c).sum())))
+            if pred <= ROUNDING * max(1.0, abs(phi)):
+                # no decrease the merit can resolve: U is (to rounding) a stationary point of Φ
+                status = "ok"
+                break
+            alpha, accepted = 1.0, False
+            for _ in range(MAX_HALVINGS + 1):
+                Ut = U + alpha * D
+                Jt = self._cost(Z0, xdot_d, Ut)
+                phit = Jt + self._penalty(Z0, Ut)
+                if phit <= phi - ARMIJO_C * alpha * pred and math.isfinite(phit):
+                    accepted = True
+                    break
+                alpha *= 0.5
+                halvings += 1
+            if not accepted:
+                break  # keep U (Φ never increases); status stays max_iter
+            step = alpha * float(np.abs(D).max())
+            U, phi = Ut, phit
+            if self.rti:
+                J = Jt
+                status = "ok"
+                break
+            J, g = pr.cost_grad_z(Z0, xdot_d, U)
+            c, JU, pen = self._merit_terms(x0, U)
+            phi = J + pen
+            if step <= TOL * max(1.0, float(np.abs(U).max())):
+                status = "ok"
+                break
+        self._U = U
+        info = {
+            "qp_backend": self.backend_name,
+            "hessian": self.hessian,
+            "halvings": halvings,
+            "merit": phi,  # Φ(U) of the returned plan (docs/constraints.md)
+            "pred_decrease": pred,  # Δ of the last QP (module docstring)
+            "slack_sum": float(lim.excess(lim.rates_of_plan(x0, U)).sum()),
+        }
+        info.update(_qp_stats(n_qp, 0, qp_iterations, solver_time if timed else math.nan))
+        info["qp_status"] = qp_status
+        return self.plan_result(
+            x0,
+            xdot_d,
+            U,
+            status,
+            it,
+            cost=J,
+            solver_time_s=solver_time if timed else math.nan,
+            info=info,
         )
 
     def _solve_compiled(self, x0, xdot_d) -> StepResult:
@@ -342,8 +565,10 @@ class SQPController(Controller):
         info.update(halvings=halvings, grad_inf=grad_inf)
         return self.plan_result(x0, xdot_d, U, status, it, cost=J, info=info)
 
-    def _failed(self, x0, xdot_d, warm, it, solver_time, err) -> StepResult:
+    def _failed(self, x0, xdot_d, warm, it, solver_time, err, stats=None) -> StepResult:
         self._U = warm
+        info = {"qp_backend": self.backend_name, "hessian": self.hessian, "error": err}
+        info.update(stats or {})
         return self.plan_result(
             x0,
             xdot_d,
@@ -351,7 +576,7 @@ class SQPController(Controller):
             "failed",
             it,
             solver_time_s=solver_time,
-            info={"qp_backend": self.backend_name, "hessian": self.hessian, "error": err},
+            info=info,
         )
 
 
@@ -359,6 +584,16 @@ class SQPRTIController(SQPController):
     name = "sqp-rti"
     description = "SQP real-time iteration: one QP + line search per step on the smoothed cost"
     rti = True
+
+
+def _qp_stats(count: int, failures: int, iterations, time_s: float) -> dict:
+    """The QP statistics of one step in ``StepResult.info`` (docs/controllers.md)."""
+    return {
+        "qp_count": count,  # QPs solved in the step (the failed one included)
+        "qp_failures": failures,  # 0, or 1: a failed QP ends the step
+        "qp_iterations": iterations,  # summed as reported; None if the backend reports none
+        "qp_time_s": time_s,  # summed backend-reported time [s]; nan if none reported
+    }
 
 
 def psd_clip_2x2(a, b, c):

@@ -25,7 +25,7 @@ from collections.abc import Callable
 from typing import Any
 
 from ...errors import SolverNotFound
-from .base import QPBackend, QPResult
+from .base import QPBackend, QPResult, StepQP
 
 
 def _osqp_factory(n: int, **opts):
@@ -132,6 +132,7 @@ __all__ = [
     "DEFAULT_BACKEND",
     "QPBackend",
     "QPResult",
+    "StepQP",
     "make_qp_backend",
     "qp_backend_available",
     "qp_backend_missing",

@@ -33,6 +33,29 @@ class QPResult:
     status: str = ""  #: the backend's own status word ("solved", "max_iter", ...)
 
 
+@dataclass(frozen=True)
+class StepQP:
+    """One QP as handed to :meth:`QPBackend.solve`: the constrained sqp step of
+    docs/constraints.md, recorded for the backend comparison (:mod:`mpc_bench.qp_compare`)."""
+
+    P: np.ndarray  #: (n, n) symmetric
+    q: np.ndarray  #: (n,)
+    lb: np.ndarray  #: (n,) lower bounds on d
+    ub: np.ndarray  #: (n,) upper bounds on d
+    A: np.ndarray  #: (m, n) dense general rows
+    l: np.ndarray  #: (m,) lower sides (−inf: none)  # noqa: E741
+    u: np.ndarray  #: (m,) upper sides (+inf: none)
+    initvals: np.ndarray | None = None  #: (n,) primal warm start
+
+    def copy(self) -> StepQP:
+        return StepQP(
+            *(np.array(a, dtype=float) for a in (self.P, self.q, self.lb, self.ub, self.A)),
+            np.array(self.l, dtype=float),
+            np.array(self.u, dtype=float),
+            None if self.initvals is None else np.array(self.initvals, dtype=float),
+        )
+
+
 @runtime_checkable
 class QPBackend(Protocol):
     """A QP solver for one size n (module docstring)."""

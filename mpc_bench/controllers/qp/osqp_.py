@@ -166,11 +166,13 @@ class OSQPBackend:
 #: defaults for over-relaxation and scaling, which the active rows need (unlike the loose rows
 #: above), polishing on (it makes the active set exact; with the slack bounds s ≥ 0 some row is
 #: always active, so the "Polishing not needed" line is never printed), and the fixed
-#: ρ-adaptation interval for determinism
+#: ρ-adaptation interval for determinism.  eps 1e-6: polishing then solves the KKT system of the
+#: identified active set exactly (errors ~1e-15 against an active-set solver on the sqp QPs),
+#: while eps 1e-8 took 1.5-4x the ADMM iterations for the same polished answer
 CONSTRAINED_SETTINGS = {
     "verbose": False,
-    "eps_abs": 1e-8,
-    "eps_rel": 1e-8,
+    "eps_abs": 1e-6,
+    "eps_rel": 1e-6,
     "polishing": True,
     "polish_refine_iter": 5,
     "warm_starting": True,
