@@ -193,9 +193,7 @@ class Limits:
         N = self.N
         Gp, Gv = self.problem.G[:N], self.problem.G[N:]
         # ∂c_{k,i}/∂U[j, a] = ∂c/∂pos_a · Gp[k, j] + ∂c/∂vel_a · Gv[k, j]
-        JU = (
-            Jx[:, :, None, 0:2] * Gp[:, None, :, None] + Jx[:, :, None, 2:4] * Gv[:, None, :, None]
-        )
+        JU = Jx[:, :, None, 0:2] * Gp[:, None, :, None] + Jx[:, :, None, 2:4] * Gv[:, None, :, None]
         return c, JU
 
     # ---------------------------------------------------------------- cost and violation

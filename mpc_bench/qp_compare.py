@@ -1,7 +1,8 @@
 """The QP-backend comparison on the constrained sqp QPs (docs/constraints.md, "The step QPs").
 
-1. **Collect** (:func:`collect_qps`): closed-loop ``sqp`` runs under ``constraints=limits`` of
-   the given scenarios (each cut to ``duration`` seconds) record every step QP they solve
+1. **Collect** (:func:`collect_qps`): closed-loop ``sqp`` runs (QP backend
+   :data:`COLLECT_BACKEND`) under ``constraints=limits`` of the given scenarios
+   (each cut to ``duration`` seconds) record every step QP they solve
    (:attr:`SQPController.qp_log`, the QP exactly as handed to the backend, with its primal warm
    start) and the (x_0, set point) of every control step.  Up to ``max_qps`` QPs per scenario
    are kept, evenly spread over the run.
@@ -38,6 +39,9 @@ from .sim import simulate
 
 #: a row or bound counts as active when within this distance of its side (scaled by max(1, |side|))
 ACTIVE_TOL = 1e-6
+#: the backend of the closed-loop runs that collect the QPs: an active-set solver, exact and the
+#: fastest on these QPs, so the recorded trajectory is the exact SQP's
+COLLECT_BACKEND = "daqp"
 #: IPOPT tolerance of the constrained reference optimum
 IPOPT_TOL = 1e-10
 #: the reference QP solver and its tolerances (an interior point method, then an active-set
@@ -121,8 +125,12 @@ def collect_qps(
     duration: float = 2.0,
     max_qps: int = 40,
     overrides: dict[str, Any] | None = None,
+    collect_backend: str = COLLECT_BACKEND,
 ) -> tuple[list[QPCase], list[PlanState]]:
-    """The step QPs and control steps of closed-loop ``sqp`` under limits (module docstring)."""
+    """The step QPs and control steps of closed-loop ``sqp`` under limits (module docstring),
+    solved along the run by ``collect_backend`` (osqp where it is not installed)."""
+    if not qp_backend_available(collect_backend)[0]:
+        collect_backend = "osqp"
     names = list(scenarios or list_scenarios())
     if max_qps < 1:
         raise ConfigError(f"max_qps = {max_qps} must be >= 1")
@@ -134,7 +142,8 @@ def collect_qps(
         sc = load_scenario(name)
         if duration < sc.duration:
             sc = sc.truncated(duration)
-        settings = run_settings(sc, {**(overrides or {}), "constraints": "limits"})
+        over = {"qp_backend": collect_backend, **(overrides or {}), "constraints": "limits"}
+        settings = run_settings(sc, over)
         robot = load_undercarriage(sc.robot)
         ctrl = build_controller("sqp", settings, robot)
         log: list[StepQP] = []
@@ -248,7 +257,7 @@ def ipopt_constrained(ctrl, x0, xdot_d, U0=None) -> np.ndarray:
     box as bounds; tolerance :data:`IPOPT_TOL`.  ``ctrl`` is a built controller with limits."""
     import casadi as ca
 
-    from .casadi_model import cost_expr, step_expr, steer_rate_expr
+    from .casadi_model import cost_expr, steer_rate_expr, step_expr
 
     lim = ctrl.limits
     cfg = ctrl.eval_problem.cfg

@@ -458,3 +458,49 @@ def write_all(
     )
     paths.append(io.atomic_write_text(store.out / "report.md", md))
     return paths
+
+
+# ---------------------------------------------------------------- qp-compare
+#: columns of the QP-backend comparison (mpc_bench.qp_compare.BackendRow), header and unit
+QP_COMPARE_COLUMNS = (
+    ("backend", "backend", ""),
+    ("qps", "QPs", ""),
+    ("failures", "failures", ""),
+    ("time_median_ms", "time p50 [ms]", ".3g"),
+    ("time_p99_ms", "time p99 [ms]", ".3g"),
+    ("iterations_median", "iter p50", ".3g"),
+    ("err_median", "err p50", ".1e"),
+    ("err_max", "err max", ".1e"),
+    ("active_mismatch", "active-set diff", ""),
+    ("plans", "plans", ""),
+    ("plan_failures", "plan failures", ""),
+    ("phi_gap_median", "Φ gap p50", ".1e"),
+    ("phi_gap_max", "Φ gap max", ".1e"),
+)
+
+
+def qp_compare_table(rows) -> tuple[list[str], list[list[Any]]]:
+    """(header, rows) of the QP-backend comparison (:class:`~mpc_bench.qp_compare.BackendRow`
+    list): backend-reported time per QP, iterations, failures, the error against the reference
+    QP solution and the Φ gap of converged sqp against constrained IPOPT (docs/constraints.md)."""
+    header = [h for _, h, _ in QP_COMPARE_COLUMNS]
+    body = [[getattr(r, k) for k, _, _ in QP_COMPARE_COLUMNS] for r in rows]
+    return header, body
+
+
+def qp_compare_markdown(result) -> str:
+    """The comparison (a :class:`~mpc_bench.qp_compare.QPCompareResult`) as one Markdown
+    section: a single-line heading, what was compared, the table."""
+    header, body = qp_compare_table(result.rows)
+    fmts = [f for _, _, f in QP_COMPARE_COLUMNS]
+    cells = [[cell(v, f) if f else cell(v) for v, f in zip(r, fmts, strict=True)] for r in body]
+    intro = (
+        f"{result.n_qps} constrained sqp QPs ({result.binding_qps} with a binding rate row or "
+        f"box bound) from closed-loop sqp under constraints=limits on "
+        f"{', '.join(result.scenarios)}; {result.n_variables} variables (ΔU, slack), "
+        f"{result.n_rows} rows plus bounds; reference: {result.reference}. "
+        "err = ‖z − z*‖∞/max(1, ‖z*‖∞); Φ gap = (Φ_sqp − Φ_IPOPT)/max(1, |Φ_IPOPT|)."
+    )
+    return "\n".join(
+        ["## QP backends on the constrained QPs", "", intro, "", tables.markdown(header, cells), ""]
+    )

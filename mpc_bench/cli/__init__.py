@@ -2,8 +2,8 @@
 the library.
 
 One module per command (``list``, ``run`` and ``solve`` in :mod:`.info`; ``bench``, ``tune``,
-``compare``, ``regress``, ``claims``, ``plot``, ``microbench``, ``profiles``), each with
-``add_arguments(parser)`` and ``main(args) -> int``.  Every
+``compare``, ``regress``, ``claims``, ``plot``, ``microbench``, ``profiles``,
+``qp-compare``), each with ``add_arguments(parser)`` and ``main(args) -> int``.  Every
 :class:`~mpc_bench.errors.MpcBenchError` (a user mistake) ends as one line on stderr and exit
 status 2, never a traceback; Ctrl-C keeps what finished and exits 130.
 """
@@ -29,6 +29,7 @@ COMMANDS = {
     "claims": ("claims", "the paper's claims in numbers: pmp against pf per scenario"),
     "microbench": ("microbench", "time one PMP iteration (hot path against a Python loop)"),
     "profiles": ("profiles", "step-width rules: convergence, performance profiles, outlook"),
+    "qp-compare": ("qp_compare", "QP backends on the constrained sqp QPs: time, accuracy, gaps"),
 }
 
 

@@ -501,7 +501,9 @@ class SQPController(Controller):
             # ≥ ½ dᵀHd for the exact QP minimiser, and −Δ bounds the directional derivative of Φ
             # (e convex), so Armijo on Φ(U + αd) ≤ Φ − η α Δ is the exact-penalty line search
             c_lin = c.reshape(-1) + qpd.A[: c.size, :n] @ d
-            pred = -(float(qpd.q[:n] @ d) + ws * float((lim.excess(c_lin).sum() - lim.excess(c).sum())))
+            pred = -(
+                float(qpd.q[:n] @ d) + ws * float(lim.excess(c_lin).sum() - lim.excess(c).sum())
+            )
             if pred <= ROUNDING * max(1.0, abs(phi)):
                 # no decrease the merit can resolve: U is (to rounding) a stationary point of Φ
                 status = "ok"

@@ -14,7 +14,8 @@ with P dense and symmetric (n, n), ``ok`` False when the backend did not solve t
 
 ``osqp`` is OSQP used directly (one persistent solver, ``update()`` per QP; with general rows
 built as ``make_qp_backend("osqp", n, A_pattern=mask, P_pattern=mask)``, which fixes their
-sparsity pattern); the others go through qpsolvers (which accept and ignore the patterns).  A backend that is not installed is "unavailable, install X", never an
+sparsity pattern); the others go through qpsolvers (which accept and ignore the patterns).
+A backend that is not installed is "unavailable, install X", never an
 ImportError: only :func:`make_qp_backend` raises, with :class:`~mpc_bench.errors.SolverNotFound`
 and one line.
 """

@@ -9,9 +9,10 @@ are the linearised constraints of the constrained variant (docs/constraints.md);
 for them is told their count and sparsity pattern at construction (``A_pattern``, a boolean
 (m, n) mask, and ``P_pattern``, the structural nonzeros of P) so that a persistent solver can keep
 one pattern and only refresh values.  ``initvals`` is a primal warm start for the solvers that
-take one (qpsolvers' ``initvals``; the persistent OSQP warm starts from its previous solution).  ``reset()`` forgets any warm start (the start of a run), so a
-run after it repeats bit for bit.  Backends never raise for a QP they could not solve: they
-report ``ok = False`` (the controller also survives one that raises, docs/faults.md).
+take one (qpsolvers' ``initvals``; the persistent OSQP warm starts from its previous solution).
+``reset()`` forgets any warm start (the start of a run), so a run after it repeats bit for bit.
+Backends never raise for a QP they could not solve: they report
+``ok = False`` (the controller also survives one that raises, docs/faults.md).
 """
 
 from __future__ import annotations
@@ -63,8 +64,6 @@ class QPBackend(Protocol):
     name: str
     n: int
 
-    def solve(
-        self, P, q, lb=None, ub=None, A=None, l=None, u=None, initvals=None
-    ) -> QPResult: ...
+    def solve(self, P, q, lb=None, ub=None, A=None, l=None, u=None, initvals=None) -> QPResult: ...
 
     def reset(self) -> None: ...

@@ -16,9 +16,10 @@ qpsolvers builds a fresh solver object on every call, so there is no persistent 
 - general rows l ≤ A d ≤ u (the constrained variant, docs/constraints.md) become qpsolvers'
   G d ≤ h (:func:`_as_inequalities`), dense or CSC as P; ``initvals`` is handed on (qpsolvers
   passes it to the solvers that take a primal warm start and ignores it for the others);
-- constraints: the unconstrained step QP has none, but clarabel (and mosek, scs) hand unconstrained QPs to
-  SciPy's LSQR instead of solving them, so every backend gets the trivial box |d| ≤ ``BOX``
-  (1e4 rad/s², far above any step the SQP takes) unless the caller passes bounds.
+- constraints: the unconstrained step QP has none, but clarabel (and mosek, scs) hand
+  unconstrained QPs to SciPy's LSQR instead of solving them, so every backend gets the
+  trivial box |d| ≤ ``BOX`` (1e4 rad/s², far above any step the SQP takes)
+  unless the caller passes bounds.
 
 ``solver_time_s`` is qpsolvers' ``Solution.solve_time``: the wall time of the backend's solve call
 alone, without qpsolvers' problem conversion (``build_time``).  ``iterations`` and ``status`` come

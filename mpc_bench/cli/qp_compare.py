@@ -1,0 +1,60 @@
+"""`mpc-bench qp-compare`: every QP backend on the constrained sqp QPs of closed-loop runs
+(docs/constraints.md); writes ``qp_compare.csv`` (one row per backend), ``qp_solves.csv`` (one
+row per backend and QP) and ``qp_compare.md`` atomically into ``--out``."""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import asdict, fields
+
+from .common import names
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--out", required=True, help="folder for the CSV and Markdown tables")
+    p.add_argument(
+        "--scenarios", default="all", help="comma-separated scenario names, or 'all' (default)"
+    )
+    p.add_argument(
+        "--backends", default="all", help="comma-separated QP backends, or 'all' installed"
+    )
+    p.add_argument(
+        "--duration", type=float, default=2.0, help="seconds of each scenario to run (default 2)"
+    )
+    p.add_argument(
+        "--max-qps", type=int, default=40, help="QPs kept per scenario, evenly spread (default 40)"
+    )
+    p.add_argument(
+        "--plans",
+        type=int,
+        default=2,
+        help="control steps per scenario for the Φ gap against IPOPT (default 2; 0: none)",
+    )
+
+
+def main(args) -> int:
+    from .. import io
+    from ..bench import select_scenarios
+    from ..qp_compare import BackendRow, QPSolve, collect_qps, compare_backends
+    from ..report import qp_compare_markdown
+
+    out = io.ensure_out_dir(args.out)
+    scenarios = [src for src, _ in select_scenarios(names(args.scenarios))]
+    backends = None if args.backends == "all" else names(args.backends)
+    if args.plans < 0:
+        print("mpc-bench: error: --plans must be >= 0", file=sys.stderr)
+        return 2
+    cases, states = collect_qps(scenarios, duration=args.duration, max_qps=args.max_qps)
+    result = compare_backends(cases, states, backends=backends, plans=args.plans)
+    text = qp_compare_markdown(result)
+    cols = [f.name for f in fields(BackendRow)]
+    io.atomic_write_csv(
+        out / "qp_compare.csv", cols, [[asdict(r)[c] for c in cols] for r in result.rows]
+    )
+    scols = [f.name for f in fields(QPSolve)]
+    io.atomic_write_csv(
+        out / "qp_solves.csv", scols, [[asdict(s)[c] for c in scols] for s in result.solves]
+    )
+    io.atomic_write_text(out / "qp_compare.md", text)
+    print(text)
+    return 0
