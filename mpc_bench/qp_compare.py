@@ -161,7 +161,7 @@ def collect_qps(
             _steps.extend([k] * (len(_log) - len(_steps)))
             return res
 
-        ctrl.step = tap  # type: ignore[method-assign]
+        ctrl.step = tap
         simulate(sc, robot, settings, ctrl, plan_every=0, keep_steps=False)
         keep = _spread(len(log), max_qps)
         cases.extend(QPCase(sc.name, steps[i], log[i]) for i in keep)
@@ -278,7 +278,7 @@ def ipopt_constrained(ctrl, x0, xdot_d, U0=None) -> np.ndarray:
             sk = S[k * M : (k + 1) * M]
             g += [ck - sk, ck + sk]
         f = J + lim.cfg.slack_weight * ca.sum1(S)
-        opts = {
+        opts: dict[str, Any] = {
             "print_time": False,
             "error_on_fail": False,
             "ipopt.print_level": 0,

@@ -49,11 +49,18 @@ class StepQP:
     initvals: np.ndarray | None = None  #: (n,) primal warm start
 
     def copy(self) -> StepQP:
+        def f(a):
+            return np.array(a, dtype=float)
+
         return StepQP(
-            *(np.array(a, dtype=float) for a in (self.P, self.q, self.lb, self.ub, self.A)),
-            np.array(self.l, dtype=float),
-            np.array(self.u, dtype=float),
-            None if self.initvals is None else np.array(self.initvals, dtype=float),
+            f(self.P),
+            f(self.q),
+            f(self.lb),
+            f(self.ub),
+            f(self.A),
+            f(self.l),
+            f(self.u),
+            None if self.initvals is None else f(self.initvals),
         )
 
 

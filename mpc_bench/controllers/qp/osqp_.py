@@ -240,7 +240,16 @@ class OSQPConstrainedBackend:
     def reset(self) -> None:
         """A fresh solver: no warm start, ρ at its initial value (a run repeats bit for bit)."""
         self._solver = self._osqp.OSQP()
-        self._solver.setup(self._P, np.zeros(self.n), self._A, self._l, self._u, **self.settings)
+        # copies: OSQP's wrapper writes later update() values into the matrices it was set up
+        # with, and a reset must start from the same data (a run repeats bit for bit)
+        self._solver.setup(
+            self._P.copy(),
+            np.zeros(self.n),
+            self._A.copy(),
+            np.full(self.m + self.n, -np.inf),
+            np.full(self.m + self.n, np.inf),
+            **self.settings,
+        )
         self.last_info = None
 
     def solve(self, P, q, lb=None, ub=None, A=None, l=None, u=None, initvals=None) -> QPResult:

@@ -74,6 +74,14 @@ SOLVERS: dict[str, tuple[str, bool, dict]] = {
 }
 
 
+#: per solver, options replacing the above on QPs with general rows (the constrained variant):
+#: HiGHS at feasibility tolerances 1e-10 reported "not found" on a constrained sqp QP whose rate
+#: rows bind (tests/test_sqp_limits.py), at 1e-9 it solves it to ~1e-9
+CONSTRAINED_OPTIONS: dict[str, dict] = {
+    "highs": {"primal_feasibility_tolerance": 1e-9, "dual_feasibility_tolerance": 1e-9},
+}
+
+
 def available(name: str) -> bool:
     """Whether qpsolvers is importable and reports the backend of ``name`` as installed."""
     try:
@@ -100,6 +108,7 @@ class QPSolversBackend:
         self.n = n
         self.solver, self.dense, opts = SOLVERS[name]
         self.options = {**opts, **options}
+        self.constrained_options = {**opts, **CONSTRAINED_OPTIONS.get(name, {}), **options}
         self._lb = np.full(n, -BOX)
         self._ub = np.full(n, BOX)
         if self.solver == "highs":
@@ -118,6 +127,10 @@ class QPSolversBackend:
         P = np.asarray(P, dtype=float)
         if self.dense:
             Pm = P
+        elif A is not None:
+            # the constrained QP's P is mostly zero (the slack block is diagonal): its own
+            # nonzeros, not the full pattern (HiGHS failed on the explicit zeros of that)
+            Pm = self._sp.csc_matrix(P)
         else:
             # full symmetric pattern, column-major data (P is symmetric: row-major ravel works)
             Pm = self._sp.csc_matrix(
@@ -142,7 +155,11 @@ class QPSolversBackend:
             # the caller records the failure
             warnings.simplefilter("ignore")
             sol = self._qpsolvers.solve_problem(
-                problem, solver=self.solver, verbose=False, **kw, **self.options
+                problem,
+                solver=self.solver,
+                verbose=False,
+                **kw,
+                **(self.options if A is None else self.constrained_options),
             )
         x = sol.x
         ok = bool(sol.found) and x is not None and bool(np.isfinite(x).all())
