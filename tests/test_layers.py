@@ -57,7 +57,7 @@ UPPER_LAYERS: list[tuple[str, ...]] = [
     ("sim",),  # the closed loop, reducing its plant samples as it goes (metrics.PlantStats)
     ("run",),  # one cell
     ("executor",),  # cells in processes or on Dask
-    ("claims", "sweep", "compare", "regress", "microbench", "profiles"),  # jobs and readers
+    ("claims", "sweep", "compare", "regress", "microbench", "profiles", "qp_compare"),  # jobs
     ("report", "plots", "tune_plots"),  # Markdown, figures
     ("bench", "tune"),  # the jobs that end in a report
     (
@@ -72,6 +72,7 @@ UPPER_LAYERS: list[tuple[str, ...]] = [
         "cli.plot",
         "cli.microbench",
         "cli.profiles",
+        "cli.qp_compare",
         "__main__",
     ),
 ]
