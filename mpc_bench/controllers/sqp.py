@@ -42,11 +42,37 @@ With ``backend=c`` (``hessian=psd`` only) the whole step is one call of compiled
 Cholesky solve of H d = −∇J instead of a QP backend (there are no constraints); the constants
 above are handed to it, the step result is made here.
 
+Under limits (``constraints=limits``, docs/constraints.md).  Each QP is in z = (ΔU (2N), s (MN)):
+
+    min ½ ΔUᵀ H ΔU + ½ ε sᵀs + ∇J(U)ᵀ ΔU + w_s Σ s
+    s.t. −β̇_max − s ≤ c + A_c ΔU ≤ β̇_max + s     (2MN rows, A_c = ∂c/∂U of Limits.jacobian_u)
+         s ≥ 0,   −u_max ≤ U + ΔU ≤ u_max
+
+with H the same PSD model as above and ε = ``SLACK_REG`` (quadprog and daqp need P positive
+definite).  Globalisation is Armijo on the exact-penalty (L1) merit Φ(U) = J(U) + w_s Σ e(c(U)),
+e(c) = max(0, |c| − β̇_max) (:meth:`Limits.merit`), with the predicted decrease of the linearised
+merit Δ = −(∇Jᵀd + w_s Σ [e(c + A_c d) − e(c)]): e is convex, so the directional derivative of
+Φ along d is at most −Δ, and Δ ≥ ½ dᵀHd > 0 at the exact QP minimiser (the QP's value at d is at
+most its value at 0).  A step is taken when Φ(U + αd) ≤ Φ(U) − 1e-4·α·Δ (α halved up to 20
+times); no multipliers are needed, so every backend is globalised alike.  Converged ``sqp``
+stops ``ok`` when Δ ≤ ``ROUNDING``·max(1, |Φ|) (nothing left that the merit can resolve) or the
+accepted step ‖αd‖∞ ≤ 1e-9·max(1, ‖U‖∞); a line search without decrease keeps U with
+``max_iter``.  ``sqp-rti`` does one QP and one line search.  The warm start is the shifted plan
+clipped into the box; the QP's primal warm start is ΔU = 0, s = e(c) (feasible);
+:meth:`SQPController.constrained_qp` builds the QP.  The persistent OSQP gets the sparsity
+pattern of the rows (causal: stage k depends on u_0..u_{k-1}) at build and ``update()`` s the
+values per QP; the qpsolvers backends get ``initvals``.  ``backend=c`` refuses limits.
+
+QP statistics (both variants) are in ``StepResult.info``: ``qp_count`` (QPs of the step),
+``qp_failures`` (0, or 1: a failed QP ends the step), ``qp_iterations`` (summed as reported;
+None if the backend reports none), ``qp_time_s`` (summed backend-reported time, nan if none;
+equal to ``solver_time_s``), ``qp_status`` (the last QP's status word).  Under limits also
+``merit`` (Φ of the returned plan), ``pred_decrease`` (Δ of the last QP) and ``slack_sum``.
+
 A QP backend that fails (reports failure, returns non-finite values or raises) makes the step
 ``failed``: the step returns the warm start (the shifted previous plan), which is also the next
 warm start; the closed loop goes on.  ``solver_time_s`` sums the backend-reported QP times of the
-step (nan if the backend reports none), ``info["qp_iterations"]`` their reported iteration counts
-(None if the backend reports none); the backends share one protocol and result type
+step (nan if the backend reports none); the backends share one protocol and result type
 (:mod:`mpc_bench.controllers.qp.base`).
 """
 
