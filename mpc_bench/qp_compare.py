@@ -31,6 +31,7 @@ import numpy as np
 
 from .controllers import build_controller
 from .controllers.qp import StepQP, make_qp_backend, qp_backend_available, qp_backend_names
+from .controllers.sqp import OSQP_SLACK_SCALE
 from .errors import ConfigError
 from .robot import load_undercarriage
 from .run import run_settings
@@ -369,6 +370,7 @@ def compare_backends(
                     n,
                     A_pattern=_pattern(cases, c.scenario),
                     P_pattern=_p_pattern(cases, c.scenario),
+                    col_scale=_col_scale(c.qp),
                 )
                 scen = c.scenario
             ok, t, iters, status, z = _solve_one(backend, c.qp)
@@ -416,6 +418,16 @@ def compare_backends(
         reference=f"{REFERENCE_BACKEND} (tol 1e-12) + KKT polish",
         settings=dict(overrides or {}),
     )
+
+
+def _col_scale(qp: StepQP) -> np.ndarray:
+    """The controller's column scaling for the persistent OSQP: 1 on ΔU, OSQP_SLACK_SCALE on
+    the slack."""
+    m = qp.A.shape[0]
+    n2 = qp.q.size - m // 2
+    D = np.ones(qp.q.size)
+    D[n2:] = OSQP_SLACK_SCALE
+    return D
 
 
 def _pattern(cases: list[QPCase], scenario: str) -> np.ndarray:

@@ -17,6 +17,7 @@ from mpc_bench.errors import ConfigError
 from mpc_bench.qp_compare import (
     BackendRow,
     QPCompareResult,
+    _col_scale,
     active_set,
     collect_qps,
     compare_backends,
@@ -115,7 +116,8 @@ def test_every_backend_agrees_on_a_constrained_qp(capfd, name, state):
     _available(name)
     c, qp = _first_qp(*state)
     z_ref = reference_solution(qp)
-    b = make_qp_backend(name, qp.q.size, A_pattern=c._A_pattern)
+    # as the controller builds it (the slack scaling is read by osqp only)
+    b = make_qp_backend(name, qp.q.size, A_pattern=c._A_pattern, col_scale=_col_scale(qp))
     res = b.solve(qp.P, qp.q, qp.lb, qp.ub, A=qp.A, l=qp.l, u=qp.u, initvals=qp.initvals)
     assert isinstance(res, QPResult) and res.ok, res.status
     err = np.abs(res.x - z_ref).max() / max(1.0, np.abs(z_ref).max())

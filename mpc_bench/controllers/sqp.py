@@ -101,6 +101,11 @@ SLACK_REG = 1e-6
 #: finite upper bound on each slack [rad/s] (several solvers turn infinite bounds into rows);
 #: never binds: |c| ≤ |u̇|/(2σ) is a few hundred rad/s at most
 SLACK_MAX = 1e6
+#: OSQP solves for s̃ = s / OSQP_SLACK_SCALE: the bounds s ≥ 0 carry multipliers near w_s = 1e4,
+#: which ADMM builds up slowly.  Measured on 386 recorded QPs (fig4, trap) and 16 controller
+#: steps: unscaled 39 QPs hit 10000 iterations; 1e-2 none and no failed step; 1e-3 and 1e-4
+#: failed steps again (docs/constraints.md)
+OSQP_SLACK_SCALE = 1e-2
 #: up to this horizon the stage-Hessian map is one precomputed (3N × 4N²) matrix (N = 40: 15 MB)
 DENSE_MAP_MAX_N = 40
 
@@ -205,7 +210,10 @@ class SQPController(Controller):
         self._uc = np.full(2 * mn, np.inf)
         self._lbc = np.zeros(self.n_qp)
         self._ubc = np.full(self.n_qp, SLACK_MAX)
-        kwargs = {"A_pattern": self._A_pattern, "P_pattern": P_pattern}
+        # the slack scaled for the persistent OSQP (OSQP_SLACK_SCALE); qpsolvers ignores it
+        col_scale = np.ones(self.n_qp)
+        col_scale[self.n :] = OSQP_SLACK_SCALE
+        kwargs = {"A_pattern": self._A_pattern, "P_pattern": P_pattern, "col_scale": col_scale}
         self.qp = make_qp_backend(self.backend_name, self.n_qp, **kwargs)
 
     def _build_kernel(self):

@@ -34,8 +34,8 @@ def _osqp_factory(n: int, **opts):
 
     if opts.get("A_pattern") is not None:  # general rows: the constrained persistent solver
         return OSQPConstrainedBackend(n, **opts)
-    opts.pop("A_pattern", None)
-    opts.pop("P_pattern", None)
+    for key in ("A_pattern", "P_pattern", "col_scale"):
+        opts.pop(key, None)
     return OSQPBackend(n, **opts)
 
 

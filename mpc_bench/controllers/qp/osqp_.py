@@ -203,11 +203,16 @@ class OSQPConstrainedBackend:
 
     name = "osqp"
 
-    def __init__(self, n: int, A_pattern, P_pattern=None, P0=None, **settings):
+    def __init__(self, n: int, A_pattern, P_pattern=None, P0=None, col_scale=None, **settings):
         import osqp
         import scipy.sparse as sp
 
         self.n = n
+        # d = D d̃: OSQP solves for d̃ (P̃ = DPD, q̃ = Dq, Ã = AD, bounds / D).  The sqp controller
+        # scales the slack (sqp.OSQP_SLACK_SCALE): the bounds s ≥ 0 carry multipliers ≈ w_s =
+        # 1e4 otherwise, which ADMM builds up only slowly
+        self._D = np.ones(n) if col_scale is None else np.asarray(col_scale, dtype=float)
+        self._DD = np.outer(self._D, self._D)
         A_mask = np.asarray(A_pattern, dtype=bool)
         self.m = A_mask.shape[0]
         if A_mask.shape != (self.m, n):
@@ -253,19 +258,20 @@ class OSQPConstrainedBackend:
         self.last_info = None
 
     def solve(self, P, q, lb=None, ub=None, A=None, l=None, u=None, initvals=None) -> QPResult:
-        m, n = self.m, self.n
-        np.take(np.asarray(P, float), self._P_take, out=self._Px)
+        m, n, D = self.m, self.n, self._D
+        np.take(np.asarray(P, float) * self._DD, self._P_take, out=self._Px)
         if A is not None:
-            self._Ax[self._A_slot] = np.take(np.asarray(A, float), self._A_take)
+            self._Ax[self._A_slot] = np.take(np.asarray(A, float) * D, self._A_take)
         self._l[:m] = -np.inf if l is None else l
         self._u[:m] = np.inf if u is None else u
-        self._l[m:] = -np.inf if lb is None else lb
-        self._u[m:] = np.inf if ub is None else ub
+        self._l[m:] = -np.inf if lb is None else np.asarray(lb, float) / D
+        self._u[m:] = np.inf if ub is None else np.asarray(ub, float) / D
+        # the identity rows of [A; I] carry the bounds on d̃ = d / D
         s = self._solver
-        s.update(q=np.asarray(q, float), l=self._l, u=self._u, Px=self._Px, Ax=self._Ax)
+        s.update(q=np.asarray(q, float) * D, l=self._l, u=self._u, Px=self._Px, Ax=self._Ax)
         res = s.solve(raise_error=False)
         info = res.info
-        x = np.array(res.x, dtype=float)
+        x = np.array(res.x, dtype=float) * D
         self.last_info = info
         t = info.update_time + info.solve_time + info.polish_time
         ok = info.status_val in self._status_ok and bool(np.isfinite(x).all())

@@ -98,11 +98,14 @@ class QPSolversBackend:
     symmetric (n, n) matrix.
     """
 
-    def __init__(self, name: str, n: int, A_pattern=None, P_pattern=None, **options):
+    def __init__(
+        self, name: str, n: int, A_pattern=None, P_pattern=None, col_scale=None, **options
+    ):
         import qpsolvers
 
-        # the patterns are for a persistent solver; qpsolvers builds a fresh one per call
-        del A_pattern, P_pattern
+        # the patterns and the column scaling are for the persistent OSQP; qpsolvers builds a
+        # fresh solver per call, and these solvers were not helped by the scaling
+        del A_pattern, P_pattern, col_scale
         self._qpsolvers = qpsolvers
         self.name = name
         self.n = n
