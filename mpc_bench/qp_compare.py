@@ -83,6 +83,7 @@ class QPSolve:
     status: str
     err: float  #: ‖z − z*‖∞ / max(1, ‖z*‖∞) (nan if not ok)
     active_match: bool  #: same active set as the reference
+    binding: bool  #: a rate row or a box bound on ΔU is active in the reference solution
 
 
 @dataclass(frozen=True)
@@ -98,6 +99,9 @@ class BackendRow:
     err_median: float
     err_max: float
     active_mismatch: int  #: solved QPs whose active set differs from the reference's
+    binding_qps: int  #: of the QPs, those with a binding rate row or box bound
+    binding_failures: int  #: failures among those
+    binding_time_median_ms: float  #: median time over the solved binding QPs
     plans: int  #: converged-sqp plans solved for the Φ check
     plan_failures: int  #: of those, steps not ok / max_iter
     phi_gap_median: float  #: (Φ_sqp − Φ*)/max(1, |Φ*|), median over the plans
@@ -379,7 +383,8 @@ def compare_backends(
             if z is not None:
                 err = float(np.abs(z - z_ref).max() / max(1.0, float(np.abs(z_ref).max())))
                 match = bool((active_set(c.qp, z) == act).all())
-            solves.append(QPSolve(b, c.scenario, c.step, ok, t, iters, status, err, match))
+            bind = _binding(c.qp, act)
+            solves.append(QPSolve(b, c.scenario, c.step, ok, t, iters, status, err, match, bind))
     plan_gaps = _plan_gaps(names, states or [], plans, overrides)
     rows = []
     for b in names:
@@ -399,6 +404,9 @@ def compare_backends(
                 err_median=_pct(errs, 50),
                 err_max=max(errs) if errs else math.nan,
                 active_mismatch=sum(1 for s in good if not s.active_match),
+                binding_qps=sum(1 for s in mine if s.binding),
+                binding_failures=sum(1 for s in mine if s.binding and not s.ok),
+                binding_time_median_ms=1e3 * _pct([s.time_s for s in good if s.binding], 50),
                 plans=len(gaps[0]) + gaps[1],
                 plan_failures=gaps[1],
                 phi_gap_median=_pct(gaps[0], 50),

@@ -472,6 +472,8 @@ QP_COMPARE_COLUMNS = (
     ("err_median", "err p50", ".1e"),
     ("err_max", "err max", ".1e"),
     ("active_mismatch", "active-set diff", ""),
+    ("binding_failures", "binding failures", ""),
+    ("binding_time_median_ms", "binding p50 [ms]", ".3g"),
     ("plans", "plans", ""),
     ("plan_failures", "plan failures", ""),
     ("phi_gap_median", "Φ gap p50", ".1e"),
