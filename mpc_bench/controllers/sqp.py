@@ -2,8 +2,9 @@
 (docs/controllers.md).
 
 The decision variable is the condensed input sequence vec(U) (2N, axis-major:
-[u_φ,0 … u_φ,N-1, u_θ,0 … u_θ,N-1], as :meth:`Problem.hessian_quadratic`).  There are no
-constraints, so one SQP iteration is a Newton-type step with a convex model:
+[u_φ,0 … u_φ,N-1, u_θ,0 … u_θ,N-1], as :meth:`Problem.hessian_quadratic`).  Without limits
+(``constraints=none``, the paper's problem) there are no constraints, so one SQP iteration is a
+Newton-type step with a convex model (under limits see "Under limits" below):
 
     d = argmin ½ dᵀ H d + ∇J(U)ᵀ d,    H = H_quad + Σ_k G_p,kᵀ H_pot,k G_p,k
 
