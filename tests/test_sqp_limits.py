@@ -313,3 +313,15 @@ def test_qp_compare_cli_user_mistakes_are_one_line(tmp_path, capsys, argv):
     rc = cli_main(base + argv)
     err = capsys.readouterr().err
     assert rc == 2 and err.count("\n") == 1 and err.startswith("mpc-bench: error:")
+
+
+@pytest.mark.parametrize("name", ["sqp", "sqp-rti"])
+def test_closed_loop_under_limits_has_no_failed_step(name):
+    """The first second of fig4 (a set-point jump: the box binds) with the default backend."""
+    from mpc_bench.run import run_cell
+    from mpc_bench.scenario import load_scenario
+
+    sc = load_scenario("fig4_four_targets").truncated(1.0)
+    out = run_cell(sc, name, {"constraints": "limits", "gap_every": 0})
+    assert out.record.status_counts == {"ok": out.record.n_steps}
+    assert out.metrics.failed_steps == 0
