@@ -175,7 +175,7 @@ def test_start_beyond_the_limit_stays_solvable(name):
     assert np.abs(c.limits.rates_of_plan(x0, np.zeros((16, 2)))[0]).max() > 15.0
     res = c.step(x0, (phi_i + 0.3, theta_i - 0.2))
     assert res.status == "ok"
-    assert res.info["slack_sum"] > 0.0
+    assert res.info["solver_slack_sum"] > 0.0
     assert res.info["qp_failures"] == 0
     assert np.isfinite(res.info["merit"])
 

@@ -68,7 +68,8 @@ QP statistics (both variants) are in ``StepResult.info``: ``qp_count`` (QPs of t
 ``qp_failures`` (0, or 1: a failed QP ends the step), ``qp_iterations`` (summed as reported;
 None if the backend reports none), ``qp_time_s`` (summed backend-reported time, nan if none;
 equal to ``solver_time_s``), ``qp_status`` (the last QP's status word).  Under limits also
-``merit`` (Φ of the returned plan), ``pred_decrease`` (Δ of the last QP) and ``slack_sum``.
+``merit`` (Φ of the returned plan), ``pred_decrease`` (Δ of the last QP) and
+``solver_slack_sum`` (the optimal slack of the returned plan, Σ max(0, |c| − β̇_max)).
 
 A QP backend that fails (reports failure, returns non-finite values or raises) makes the step
 ``failed``: the step returns the warm start (the shifted previous plan), which is also the next
@@ -574,7 +575,7 @@ class SQPController(Controller):
             "halvings": halvings,
             "merit": phi,  # Φ(U) of the returned plan (docs/constraints.md)
             "pred_decrease": pred,  # Δ of the last QP (module docstring)
-            "slack_sum": float(lim.excess(lim.rates_of_plan(x0, U)).sum()),
+            "solver_slack_sum": float(lim.excess(lim.rates_of_plan(x0, U)).sum()),
         }
         info.update(_qp_stats(n_qp, 0, qp_iterations, solver_time if timed else math.nan))
         info["qp_status"] = qp_status
