@@ -325,3 +325,20 @@ def test_closed_loop_under_limits_has_no_failed_step(name):
     out = run_cell(sc, name, {"constraints": "limits", "gap_every": 0})
     assert out.record.status_counts == {"ok": out.record.n_steps}
     assert out.metrics.failed_steps == 0
+
+
+@pytest.mark.parametrize("name", ["sqp", "sqp-rti"])
+def test_deterministic_under_limits_with_osqp(name):
+    """Two controllers (and one after reset) give the same plans bit for bit."""
+
+    def plans(c):
+        x0 = np.asarray(BINDING[0], float)
+        return [c.step(x0 + 0.01 * k, BINDING[1]).U for k in range(3)]
+
+    a, b = ctrl(name), ctrl(name)
+    pa, pb = plans(a), plans(b)
+    a.reset()
+    pc = plans(a)
+    for x, y, z in zip(pa, pb, pc, strict=True):
+        np.testing.assert_array_equal(x, y)
+        np.testing.assert_array_equal(x, z)
