@@ -56,7 +56,8 @@ merit Δ = −(∇Jᵀd + w_s Σ [e(c + A_c d) − e(c)]): e is convex, so the d
 Φ along d is at most −Δ, and Δ ≥ ½ dᵀHd > 0 at the exact QP minimiser (the QP's value at d is at
 most its value at 0).  A step is taken when Φ(U + αd) ≤ Φ(U) − 1e-4·α·Δ (α halved up to 20
 times); no multipliers are needed, so every backend is globalised alike.  Converged ``sqp``
-stops ``ok`` when Δ ≤ ``ROUNDING``·max(1, |Φ|) (nothing left that the merit can resolve) or the
+stops ``ok`` when Δ ≤ ``ROUNDING``·max(1, |Φ|) (nothing left that the merit can resolve; but
+``max_iter`` when Δ < −``PRED_NEG_TOL``·max(1, |Φ|): an inexact QP gave no descent) or the
 accepted step ‖αd‖∞ ≤ 1e-9·max(1, ‖U‖∞); a line search without decrease keeps U with
 ``max_iter``.  ``sqp-rti`` does one QP and one line search.  The warm start is the shifted plan
 clipped into the box; the QP's primal warm start is ΔU = 0, s = e(c) (feasible);
@@ -103,6 +104,10 @@ SLACK_REG = 1e-6
 #: finite upper bound on each slack [rad/s] (several solvers turn infinite bounds into rows);
 #: never binds: |c| ≤ |u̇|/(2σ) is a few hundred rad/s at most
 SLACK_MAX = 1e6
+#: under limits, a predicted decrease Δ below −PRED_NEG_TOL·max(1, |Φ|) means the QP's step is
+#: no descent direction (an inexact QP solution; an exact one has Δ ≥ ½dᵀHd ≥ 0): the step
+#: ends ``max_iter``.  1e-6: a step error of ~1e-6 (OSQP's eps) times ‖∇J‖ ~ 1e2-1e4
+PRED_NEG_TOL = 1e-6
 #: OSQP solves for s̃ = s / OSQP_SLACK_SCALE: the bounds s ≥ 0 carry multipliers near w_s = 1e4,
 #: which ADMM builds up slowly.  Measured on 386 recorded QPs (fig4, trap) and 16 controller
 #: steps: unscaled 39 QPs hit 10000 iterations; 1e-2 none and no failed step; 1e-3 and 1e-4
@@ -541,8 +546,10 @@ class SQPController(Controller):
                 float(qpd.q[:n] @ d) + ws * float(lim.excess(c_lin).sum() - lim.excess(c).sum())
             )
             if pred <= ROUNDING * max(1.0, abs(phi)):
-                # no decrease the merit can resolve: U is (to rounding) a stationary point of Φ
-                status = "ok"
+                # No decrease the merit can resolve: U is (to rounding) a stationary point of Φ.
+                # A clearly negative Δ is no descent direction at all (an inexact QP solution):
+                # then the plan is kept but not called converged.
+                status = "ok" if pred >= -PRED_NEG_TOL * max(1.0, abs(phi)) else "max_iter"
                 break
             alpha, accepted = 1.0, False
             for _ in range(MAX_HALVINGS + 1):
