@@ -277,9 +277,46 @@ def run_bench(
     store = ResultsStore(out)
     t0 = time.perf_counter()
     interrupted = run_cells(cells, store, executor, progress)
+    qp = None if interrupted else qp_comparison(cells)
     elapsed = time.perf_counter() - t0
     collect_records(cells, store)
     paths = report.write_all(
-        store, cells, elapsed_s=elapsed, interrupted=interrupted, executor=executor.description
+        store,
+        cells,
+        elapsed_s=elapsed,
+        interrupted=interrupted,
+        executor=executor.description,
+        qp_compare=qp,
     )
     return BenchOutcome(cells, paths, elapsed, interrupted)
+
+
+#: the QP-backend comparison of a bench with the constrained variant: seconds of each scenario
+#: run, QPs kept per scenario, control steps per scenario for the Φ gap against IPOPT
+QP_COMPARE_DURATION, QP_COMPARE_MAX_QPS, QP_COMPARE_PLANS = 2.0, 40, 2
+
+
+def qp_comparison(cells: list[Cell]):
+    """The QP backends on the constrained sqp QPs of the bench's constrained scenarios
+    (:mod:`mpc_bench.qp_compare`), or None when no cell of ``sqp`` ran ``constraints=limits``.
+
+    Run here, in the bench's process, after the cells: it solves the same QPs with every
+    installed backend, which no single cell does."""
+    from .qp_compare import collect_qps, compare_backends
+
+    chosen = [
+        c
+        for c in cells
+        if c.controller == "sqp"
+        and c.settings.get("constraints") == "limits"
+        and isinstance(c.source, str)
+    ]
+    if not chosen:
+        return None
+    # the first constrained sqp config of the bench (its overrides: potentials or not, N, ...)
+    overrides = {k: v for k, v in chosen[0].overrides.items() if k != "gap_every"}
+    sources = list(dict.fromkeys(str(c.source) for c in chosen if c.config == chosen[0].config))
+    cases, states = collect_qps(
+        sources, duration=QP_COMPARE_DURATION, max_qps=QP_COMPARE_MAX_QPS, overrides=overrides
+    )
+    return compare_backends(cases, states, plans=QP_COMPARE_PLANS, overrides=overrides)

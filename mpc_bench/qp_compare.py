@@ -24,7 +24,7 @@ Times are the backends' own reports (:attr:`QPResult.solver_time_s`); nothing he
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -68,6 +68,7 @@ class PlanState:
     step: int
     x0: np.ndarray
     target: tuple[float, float]
+    source: str = ""  #: what :func:`load_scenario` loads it from (a shipped name or a path)
 
 
 @dataclass(frozen=True)
@@ -123,6 +124,25 @@ class QPCompareResult:
     settings: dict[str, Any] = field(default_factory=dict)
 
 
+def write_tables(result: QPCompareResult, out) -> list:
+    """``qp_compare.csv`` (one row per backend) and ``qp_solves.csv`` (one row per backend and
+    QP) into the folder ``out``, atomically; the written paths."""
+    from pathlib import Path
+
+    from . import io
+
+    out = Path(out)
+    paths = []
+    for name, kind, rows in (
+        ("qp_compare.csv", BackendRow, result.rows),
+        ("qp_solves.csv", QPSolve, result.solves),
+    ):
+        cols = [f.name for f in fields(kind)]
+        body = [[getattr(r, c) for c in cols] for r in rows]
+        paths.append(io.atomic_write_csv(out / name, cols, body))
+    return paths
+
+
 # ---------------------------------------------------------------- collect
 def collect_qps(
     scenarios: list[str] | None = None,
@@ -157,11 +177,10 @@ def collect_qps(
         own: list[PlanState] = []
         inner = ctrl.step
 
-        def tap(x0, target, _inner=inner, _log=log, _steps=steps, _own=own, _name=sc.name):
+        def tap(x0, target, _inner=inner, _log=log, _steps=steps, _own=own, _sc=(sc.name, name)):
             k = len(_own)
-            _own.append(
-                PlanState(_name, k, np.array(x0, float), (float(target[0]), float(target[1])))
-            )
+            tgt = (float(target[0]), float(target[1]))
+            _own.append(PlanState(_sc[0], k, np.array(x0, float), tgt, str(_sc[1])))
             res = _inner(x0, target)
             _steps.extend([k] * (len(_log) - len(_steps)))
             return res
@@ -478,7 +497,7 @@ def _plan_gaps(names, states, plans, overrides) -> dict[str, tuple[list[float], 
     out: dict[str, tuple[list[float], int]] = {b: ([], 0) for b in names}
     ctrls: dict[tuple[str, str], Any] = {}
     for ps in picked:
-        sc = load_scenario(ps.scenario)
+        sc = load_scenario(ps.source or ps.scenario)
         robot = load_undercarriage(sc.robot)
         settings = run_settings(sc, {**(overrides or {}), "constraints": "limits"})
         phis: dict[str, tuple[float, np.ndarray] | None] = {}

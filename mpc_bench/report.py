@@ -607,8 +607,11 @@ def write_all(
     elapsed_s: float,
     interrupted: bool,
     executor: str = "",
+    qp_compare=None,
 ) -> list[Path]:
-    """results.csv, steps.csv, figures and report.md of a bench (report last)."""
+    """results.csv, steps.csv, figures and report.md of a bench (report last); with a
+    ``qp_compare`` result (:func:`mpc_bench.bench.qp_comparison`) also ``qp_compare.csv`` and
+    its section in the report."""
     step_data = store.step_data(cells)
     paths = [store.write_results_csv(cells), store.write_steps_csv(cells, step_data)]
     figures = write_figures(store.out, cells, step_data)
@@ -620,6 +623,11 @@ def write_all(
         figures=figures,
         executor=executor,
     )
+    if qp_compare is not None:
+        from .qp_compare import write_tables
+
+        paths += write_tables(qp_compare, store.out)
+        md = md.rstrip("\n") + "\n\n" + qp_compare_markdown(qp_compare)
     paths.append(io.atomic_write_text(store.out / "report.md", md))
     return paths
 
@@ -668,5 +676,5 @@ def qp_compare_markdown(result) -> str:
         "err = ‖z − z*‖∞/max(1, ‖z*‖∞); Φ gap = (Φ_sqp − Φ_IPOPT)/max(1, |Φ_IPOPT|)."
     )
     return "\n".join(
-        ["## QP backends on the constrained QPs", "", intro, "", tables.markdown(header, cells), ""]
+        ["## QP backends on the constrained QPs", "", tables.markdown(header, cells), "", intro, ""]
     )

@@ -204,3 +204,24 @@ def test_unknown_backend_is_one_line(scenario, tmp_path, capsys):
     assert _bench(scenario, tmp_path / "o", "--controllers", "pmp", backends="fortran") == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "numpy, c" in err[0]
+
+
+@pytest.mark.slow
+def test_a_constrained_bench_compares_the_qp_backends(scenario, tmp_path, monkeypatch):
+    """With sqp under constraints=limits in the matrix, the bench solves its QPs with every
+    installed backend and reports the comparison (qp_compare.csv and a report section)."""
+    monkeypatch.setattr(bench, "QP_COMPARE_MAX_QPS", 4)
+    monkeypatch.setattr(bench, "QP_COMPARE_PLANS", 1)
+    out = tmp_path / "out"
+    assert _bench(scenario, out, "--controllers", "sqp", "--jobs", "1", "--config", "limits") == 0
+    with (out / "qp_compare.csv").open(newline="") as f:
+        rows = {r["backend"]: r for r in csv.DictReader(f)}
+    assert "osqp" in rows and all(int(r["qps"]) >= 1 for r in rows.values())
+    assert (out / "qp_solves.csv").is_file()
+    text = _report(out)
+    assert "## QP backends on the constrained QPs" in text
+    _check_report(text)
+    # without the variant there is nothing to compare
+    plain = tmp_path / "plain"
+    assert _bench(scenario, plain, "--controllers", "sqp", "--jobs", "1") == 0
+    assert not (plain / "qp_compare.csv").exists()

@@ -5,7 +5,6 @@ row per backend and QP) and ``qp_compare.md`` atomically into ``--out``."""
 from __future__ import annotations
 
 import sys
-from dataclasses import asdict, fields
 
 from .common import names
 
@@ -35,7 +34,7 @@ def add_arguments(p) -> None:
 def main(args) -> int:
     from .. import io
     from ..bench import select_scenarios
-    from ..qp_compare import BackendRow, QPSolve, collect_qps, compare_backends
+    from ..qp_compare import collect_qps, compare_backends, write_tables
     from ..report import qp_compare_markdown
 
     out = io.ensure_out_dir(args.out)
@@ -47,14 +46,7 @@ def main(args) -> int:
     cases, states = collect_qps(scenarios, duration=args.duration, max_qps=args.max_qps)
     result = compare_backends(cases, states, backends=backends, plans=args.plans)
     text = qp_compare_markdown(result)
-    cols = [f.name for f in fields(BackendRow)]
-    io.atomic_write_csv(
-        out / "qp_compare.csv", cols, [[asdict(r)[c] for c in cols] for r in result.rows]
-    )
-    scols = [f.name for f in fields(QPSolve)]
-    io.atomic_write_csv(
-        out / "qp_solves.csv", scols, [[asdict(s)[c] for c in scols] for s in result.solves]
-    )
+    write_tables(result, out)
     io.atomic_write_text(out / "qp_compare.md", text)
     print(text)
     return 0
