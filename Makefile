@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 # Timing runs pin BLAS/OpenMP to one thread so that cells do not fight over the two cores.
 THREADS := OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 VECLIB_MAXIMUM_THREADS=1 NUMEXPR_NUM_THREADS=1
 
-.PHONY: install test test-fast bench regress tune figures microbench lint format clean
+.PHONY: install test test-fast bench bench-limits regress tune figures microbench lint format clean
 
 install: $(STAMP)
 
@@ -27,6 +27,14 @@ test-fast: $(STAMP)
 
 bench: $(STAMP)
 	$(THREADS) $(BIN)/mpc-bench bench --out results
+
+# The constrained variant: potentials only vs limits only vs both, and the QP backends on the
+# constrained QPs (README, "Constrained variant"); pmp with the bb rule, which holds the limits.
+LIMITS_SCENARIOS := fig4_four_targets,fig5_singular_passes,joystick_random,trap,track_person_singular
+bench-limits: $(STAMP)
+	$(THREADS) $(BIN)/mpc-bench bench --out results/limits --scenarios $(LIMITS_SCENARIOS) \
+	  --controllers pmp,ipopt,fatrop,sqp,sqp-rti,pf --backends numpy --gap-every 10 \
+	  --config default --config limits --config limits-nopot --set step=bb
 
 regress: $(STAMP)
 	$(THREADS) $(BIN)/mpc-bench regress

@@ -93,10 +93,13 @@ def parse_configs(texts) -> tuple[tuple[str, dict[str, Any]], ...]:
 
 def runs_config(controller: str, settings: dict[str, Any]) -> bool:
     """Whether ``controller`` runs a config with these (resolved) settings: a config of the
-    constrained variant only by the controllers that solve it (the "limits" scope), so that
-    asking the bench for the variant does not fill it with failed cells."""
+    constrained variant only by the controllers that solve it (the "limits" scope) and in the
+    numpy tier (no compiled backend solves it), so that asking the bench for the variant does
+    not fill it with failed cells."""
     if settings.get("constraints", "none") == "none":
         return True
+    if settings.get("backend", "numpy") != "numpy":  # the variant has no compiled tier
+        return False
     from .controllers import get_controller
 
     try:
