@@ -81,9 +81,9 @@ _OTHER = [
         "step",
         "fixed",
         "-",
-        "PMP step-width rule: fixed (the paper's K) | bb | armijo | adaptive | nesterov",
+        "PMP step-width rule: fixed (the paper's K) | bb | gbb | armijo | adaptive | nesterov",
         str,
-        choices=("fixed", "bb", "armijo", "adaptive", "nesterov"),
+        choices=("fixed", "bb", "gbb", "armijo", "adaptive", "nesterov"),
         scope="pmp",
     ),
     Setting(

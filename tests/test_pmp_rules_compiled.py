@@ -40,7 +40,7 @@ pytestmark = pytest.mark.skipif(not compiler_status()[0], reason="no usable C co
 #: relative agreement of the plans' costs on a step decided at the rounding floor of J
 FLOOR_RTOL = 1e-13
 
-RULES = ("bb", "armijo", "adaptive", "nesterov")
+RULES = ("bb", "gbb", "armijo", "adaptive", "nesterov")
 
 
 def _pair(robot, rule, **overrides):

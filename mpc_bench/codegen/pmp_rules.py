@@ -33,15 +33,16 @@ from .build import Library, build_library
 
 STEP_NAME = "pmp_rule_step"
 #: rule name -> code of the C driver
-RULE_CODES = {"bb": 1, "armijo": 2, "adaptive": 3, "nesterov": 4}
+RULE_CODES = {"bb": 1, "armijo": 2, "adaptive": 3, "nesterov": 4, "gbb": 5}
 #: the rule attribute that persists across control steps (bb: none, α restarts at K)
-STATE_ATTR = {"bb": None, "armijo": "alpha", "adaptive": "s", "nesterov": "alpha"}
-N_OPT = 12
+STATE_ATTR = {"bb": None, "gbb": "alpha", "armijo": "alpha", "adaptive": "s", "nesterov": "alpha"}
+N_OPT = 16
 
 DRIVER_C = r"""
 /* ---- hand-written step-rule driver: mpc_bench.codegen.pmp_rules ---------------------------- */
 #define PR_NU (2 * PR_N)
 #define PR_SCRATCH (8 * PR_NU)
+#define PR_GBB_MAXMEM 64 /* longest GLL memory the driver holds */
 
 typedef struct {
   const casadi_real *x0, *xd;
@@ -134,6 +135,30 @@ static void pr_shift(const casadi_real* U_prev, casadi_real* U) {
   }
 }
 
+/* GlobalBB.trial: the GLL line search along -g from U (cost evaluations only); 1 found (Ut, Jt),
+   0 none (alpha left at the last trial, floored), -1 evaluation error */
+static int pr_gbb_search(pr_counter* ev, const casadi_real* U, const casadi_real* g,
+                         casadi_real J, casadi_real J_ref, casadi_real* alpha,
+                         casadi_real* accepted, casadi_real* Ut, casadi_real* Jt,
+                         const casadi_real* opt) {
+  casadi_real armijo_c = opt[5], alpha_min = opt[7], s1 = opt[13], s2 = opt[14];
+  casadi_int max_backtracks = (casadi_int) opt[8], j;
+  casadi_real gg = pr_dot(g, g), a = *alpha, curv;
+  if (a * gg <= opt[15] * pr_max(1.0, fabs(J))) return 0; /* converged: the rounding floor */
+  for (j = 0; j < max_backtracks; ++j) {
+    pr_axpy(U, a, g, Ut);
+    if (pr_cost(ev, Ut, Jt)) return -1;
+    if (*Jt <= J_ref - armijo_c * a * gg) { *accepted = a; return 1; } /* false for NaN */
+    /* the minimiser of the parabola through J(0), J'(0) = -|g|^2, J(a), in [s1 a, s2 a] */
+    curv = *Jt - J + a * gg;
+    if (pr_isfinite(*Jt) && curv > 0) a = pr_min(pr_max(0.5 * a * a * gg / curv, s1 * a), s2 * a);
+    else a *= s2;
+    if (a < alpha_min) break;
+  }
+  *alpha = pr_max(a, alpha_min);
+  return 0;
+}
+
 CASADI_SYMBOL_EXPORT int pmp_rule_step_work(casadi_int* sz_arg, casadi_int* sz_res,
                                             casadi_int* sz_iw, casadi_int* sz_w) {
   *sz_arg = 5;
@@ -145,7 +170,8 @@ CASADI_SYMBOL_EXPORT int pmp_rule_step_work(casadi_int* sz_arg, casadi_int* sz_r
 
 /* arg: x0 (4), xdot_d (2), U_prev (N x 2),
         options (rule, K, budget, BB_MIN, BB_MAX, ARMIJO_C, ALPHA_MAX, ALPHA_MIN,
-                 MAX_BACKTRACKS, ADAPTIVE_W, ADAPTIVE_KAPPA, ADAPTIVE_EDGE),
+                 MAX_BACKTRACKS, ADAPTIVE_W, ADAPTIVE_KAPPA, ADAPTIVE_EDGE,
+                 GBB_MEMORY, GBB_SIGMA1, GBB_SIGMA2, GBB_FLOOR),
         state (the rule's remembered step)
    res: U (N x 2), U_warm (N x 2),
         info (J_warm, smoothed J(U), steps, gradient evaluations, cost evaluations, state) */
@@ -165,8 +191,9 @@ CASADI_SYMBOL_EXPORT int pmp_rule_step(const casadi_real** arg, casadi_real** re
   casadi_real alpha = arg[4][0]; /* armijo, nesterov: alpha; adaptive: s; bb: set below */
   casadi_real J, Jt, J0, gg, Jx = 0.0, t = 1.0, t_new, beta, sy, ss;
   casadi_real a[3], Ja[3], lo, hi, d1, c, step, edge;
-  casadi_int steps = 0, i, j, imin;
-  int known, found;
+  casadi_real hist[PR_GBB_MAXMEM], J_ref, accepted = 0.0;
+  casadi_int steps = 0, i, j, imin, n_hist = 0, memory = (casadi_int) opt[12];
+  int known, found, stalled = 0, r;
   pr_counter ev;
   (void) mem;
   ev.x0 = arg[0]; ev.xd = arg[1]; ev.iw = iw; ev.w = wi;
@@ -179,6 +206,10 @@ CASADI_SYMBOL_EXPORT int pmp_rule_step(const casadi_real** arg, casadi_real** re
   J0 = J;
   /* rule.start */
   if (rule == 1) alpha = K; /* no curvature known yet at the first step of a control step */
+  if (rule == 5) {
+    if (memory > PR_GBB_MAXMEM) return 1;
+    hist[n_hist++ % PR_GBB_MAXMEM] = J; /* a ring of the last accepted costs */
+  }
   if (rule == 4) {
     pr_copy(U, x);
     Jx = J;
@@ -259,6 +290,17 @@ CASADI_SYMBOL_EXPORT int pmp_rule_step(const casadi_real** arg, casadi_real** re
       }
       pr_copy(xn, x);
       Jx = Jt;
+    } else if (rule == 5) {
+      /* GLL reference: the max of the last `memory` accepted costs (Python max: first of equals) */
+      J_ref = hist[(n_hist - 1) % PR_GBB_MAXMEM];
+      for (i = 2; i <= memory && i <= n_hist; ++i) {
+        casadi_real h = hist[(n_hist - i) % PR_GBB_MAXMEM];
+        if (h >= J_ref) J_ref = h;
+      }
+      r = pr_gbb_search(&ev, U, g, J, J_ref, &alpha, &accepted, Ut, &Jt, opt);
+      if (r < 0) return 1;
+      if (r == 0) { stalled = 1; break; }
+      known = 1;
     } else {
       return 1;
     }
@@ -281,10 +323,27 @@ CASADI_SYMBOL_EXPORT int pmp_rule_step(const casadi_real** arg, casadi_real** re
       /* sy <= 0: no positive curvature along s, the quotient is useless: back to K */
       alpha = sy > 0 ? pr_min(pr_max(ss / sy, bb_min), bb_max) : K;
     }
+    if (rule == 5) { /* BB1 quotient; sy <= 0: the step just accepted */
+      sy = 0.0;
+      for (i = 0; i < PR_NU; ++i) s[i] = Ut[i] - U[i];
+      for (i = 0; i < PR_NU; ++i) sy += s[i] * (gt[i] - g[i]);
+      ss = pr_dot(s, s);
+      alpha = pr_min(pr_max(sy > 0 ? ss / sy : accepted, bb_min), bb_max);
+      hist[n_hist++ % PR_GBB_MAXMEM] = Jt;
+    }
     pr_copy(Ut, U);
     pr_copy(gt, g);
     J = Jt;
     ++steps;
+  }
+  /* gbb's final: one more search along the last gradient, cost evaluations only */
+  if (rule == 5 && !stalled) {
+    J_ref = hist[(n_hist - 1) % PR_GBB_MAXMEM];
+    for (i = 2; i <= memory && i <= n_hist; ++i) {
+      casadi_real h = hist[(n_hist - i) % PR_GBB_MAXMEM];
+      if (h >= J_ref) J_ref = h;
+    }
+    if (pr_gbb_search(&ev, U, g, J, J_ref, &alpha, &accepted, Ut, &Jt, opt) < 0) return 1;
   }
   /* rule.final: the lowest-cost point evaluated, else the iterate */
   pr_copy(ev.has_best ? best : U, U_out);
@@ -353,6 +412,10 @@ class PMPRuleKernel:
             sr.ADAPTIVE_W,
             sr.ADAPTIVE_KAPPA,
             sr.ADAPTIVE_EDGE,
+            sr.GBB_MEMORY,
+            sr.GBB_SIGMA1,
+            sr.GBB_SIGMA2,
+            sr.GBB_FLOOR,
         )
         self._U, self._U_warm, self._info = self.kernel.outputs
 

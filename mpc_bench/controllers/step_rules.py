@@ -43,7 +43,7 @@ from typing import Any, ClassVar, Protocol
 import numpy as np
 
 #: the rules, in the order `mpc-bench list` shows them
-RULES = ("fixed", "bb", "armijo", "adaptive", "nesterov")
+RULES = ("fixed", "bb", "gbb", "armijo", "adaptive", "nesterov")
 
 BB_MIN, BB_MAX = 1e-3, 0.5  #: clip of the Barzilai-Borwein step (Hessian eigenvalues 2-1000)
 ARMIJO_C = 1e-4  #: sufficient-decrease constant (as acados and the sqp line search)
@@ -53,6 +53,9 @@ MAX_BACKTRACKS = 30  #: cost-only trials per line search
 ADAPTIVE_W = 0.5  #: trial steps (1 − w, 1, 1 + w)·s of the adaptive rule
 ADAPTIVE_KAPPA = 2.0  #: interval scaling when the parabola's minimiser lands on an edge
 ADAPTIVE_EDGE = 0.05  #: "on an edge": within this fraction of the interval width
+GBB_MEMORY = 1  #: GLL reference: the max of the last M accepted costs (1: monotone)
+GBB_FLOOR = 1e-13  #: gbb stops when its predicted decrease α|g|² ≤ this × max(1, |J|)
+GBB_SIGMA1, GBB_SIGMA2 = 0.1, 0.5  #: safeguard of the interpolated backtrack, [σ1 α, σ2 α]
 
 
 class Oracle(Protocol):
@@ -186,6 +189,70 @@ class BarzilaiBorwein(StepRule):
         self.alpha *= 0.5
 
 
+class GlobalBB(StepRule):
+    """BB1 step under a non-monotone GLL line search (Raydan's GBB), see the module docstring."""
+
+    name = "gbb"
+    needs_cost = False  # the line search already knows J at the accepted point
+
+    def reset(self):
+        self.alpha = self.K  # the first trial of a run; then the last BB step (memory)
+
+    def start(self, it):
+        self.history = [it.J]
+        self.stalled = False
+
+    def trial(self, it, ev):
+        gg = float(np.vdot(it.g, it.g))
+        J_ref = max(self.history[-GBB_MEMORY:])  # GLL: the worst of the last M accepted
+        alpha = self.alpha
+        if alpha * gg <= GBB_FLOOR * max(1.0, abs(it.J)):
+            # the predicted decrease is at the rounding floor of J: converged; a search here
+            # would decide on rounding noise (and spend its backtracks on it)
+            self.stalled = True
+            return None
+        for _ in range(MAX_BACKTRACKS):
+            U = it.U - alpha * it.g
+            J = ev.cost(U)
+            if J <= J_ref - ARMIJO_C * alpha * gg:  # False for nan
+                self.accepted = alpha
+                return U, J
+            # backtrack to the minimiser of the parabola through J(0), J'(0) = −|g|² and
+            # J(α), kept in [σ1 α, σ2 α] (Raydan 1997); a non-finite J: × σ2
+            curv = J - it.J + alpha * gg
+            if math.isfinite(J) and curv > 0:
+                alpha = min(
+                    max(0.5 * alpha * alpha * gg / curv, GBB_SIGMA1 * alpha), GBB_SIGMA2 * alpha
+                )
+            else:
+                alpha *= GBB_SIGMA2
+            if alpha < ALPHA_MIN:
+                break
+        self.alpha = max(alpha, ALPHA_MIN)
+        self.stalled = True
+        return None
+
+    def update(self, old, new):
+        s, y = new.U - old.U, new.g - old.g
+        sy = float(np.vdot(s, y))
+        if sy > 0:
+            self.alpha = min(max(float(np.vdot(s, s)) / sy, BB_MIN), BB_MAX)
+        else:  # no positive curvature along s: retry the step just accepted
+            self.alpha = min(max(self.accepted, BB_MIN), BB_MAX)
+        self.history.append(new.J)
+        return new
+
+    def reject(self, it):
+        self.alpha *= 0.5
+
+    def final(self, it, ev):
+        # the last gradient would go unused: one more search along it, cost evaluations only
+        # (a found point enters the best-point bookkeeping of the counter)
+        if not self.stalled:
+            self.trial(it, ev)
+        return ev.best_U if ev.best_U is not None else it.U
+
+
 class Armijo(StepRule):
     """Backtracking (halve) on J(U − αg) ≤ J − c·α|g|²; the accepted α doubled next time."""
 
@@ -294,7 +361,7 @@ class Nesterov(StepRule):
 
 
 _RULES: dict[str, type[StepRule]] = {
-    r.name: r for r in (Fixed, BarzilaiBorwein, Armijo, Adaptive, Nesterov)
+    r.name: r for r in (Fixed, BarzilaiBorwein, GlobalBB, Armijo, Adaptive, Nesterov)
 }
 
 
