@@ -402,6 +402,25 @@ class Problem:
         J = 0.5 * float((U * U * self._rdiag).sum()) + 0.5 * float((ev * gz[N:]).sum())
         return J + float(Jp.sum()), grad
 
+    def cost_z(self, Z0, xdot_d, U) -> float:
+        """J(U) only, on the controller's potential, given Z0 = :meth:`free_response` (x_0).
+
+        The cost-only evaluation of the step rules' line searches: :meth:`cost`'s terms with the
+        free response computed once per control step and the potentials (eq. 13 or the smoothed
+        form, :func:`potential_of_s`) evaluated on (N, 2M) arrays of normalised offsets, as in
+        :meth:`grad_z`, instead of (N, 2M, 2) differences: equal to :meth:`cost` to rounding
+        (tests/test_definitions.py).
+        """
+        cfg = self.cfg
+        N = cfg.N
+        U = np.asarray(U, dtype=float)
+        Z = Z0 + self.G @ U
+        dx = wrap_fast(Z[:N, 0:1] - self._Cphi) * (1.0 / cfg.a)
+        dy = Z[:N, 1:2] * (1.0 / cfg.b) - self._Cth_b
+        ev = Z[N:] - xdot_d
+        J = 0.5 * float((U * U * self._rdiag).sum()) + 0.5 * float((ev * ev * self._qv).sum())
+        return J + float(potential_of_s(dx * dx + dy * dy, cfg, cfg.potential).sum())
+
     def grad_z(self, Z0, xdot_d, U) -> np.ndarray:
         """∂J/∂U only (no cost), given Z0: the inner loop of the PMP controller.
 

@@ -13,7 +13,8 @@
   ``Problem.potential_hessian``, the original potential's ``Problem.potential_grad``, the CasADi
   expression.  Fast paths with their own fused arrangement: the smoothed
   ``Problem.potential_grad`` (inside ``cost_grad_z``), ``Problem.grad_z`` (the PMP inner loop),
-  and the sqp Gauss-Newton model.
+  ``Problem.cost_z`` (the step rules' cost-only line-search pass) and the sqp Gauss-Newton
+  model.
 
 The references below are built from the sources only: Δφ wrapped by ``wrap_angle``, s and
 S = (Δφ/a², Δθ/b²) written out, then F, F', F'' of ``potential_of_s`` and the chain rule
@@ -356,9 +357,9 @@ def casadi_costs():
 
 @pytest.mark.parametrize("kind", KINDS)
 def test_cost_paths_agree(kind, casadi_costs):
-    """J(U) and ∂J/∂U: Problem.cost (from the source), the hot paths cost_grad_z and grad_z,
-    the costate recursion (eq. 16-17, 24), CasADi's expression and its AD gradient, all
-    against the gradient assembled from the source's ∇J."""
+    """J(U) and ∂J/∂U: Problem.cost (from the source), the hot paths cost_grad_z, grad_z and
+    cost_z, the costate recursion (eq. 16-17, 24), CasADi's expression and its AD gradient,
+    all against the gradient assembled from the source's ∇J."""
     pr = PROBLEMS[kind]
     N = CFG.N
     n_active = 0
@@ -379,6 +380,8 @@ def test_cost_paths_agree(kind, casadi_costs):
         Z0 = pr.free_response(x0)
         Jz, gz_hot = pr.cost_grad_z(Z0, xd, U, kind)
         assert Jz == pytest.approx(J, rel=1e-13)
+        # the line searches' cost-only pass (step rules)
+        assert pr.cost_z(Z0, xd, U) == pytest.approx(J, rel=1e-12, abs=1e-12)
         np.testing.assert_allclose(gz_hot, g_ref, rtol=1e-10, atol=1e-12 * scale)
         np.testing.assert_allclose(pr.grad_z(Z0, xd, U), gz_hot, rtol=1e-11, atol=1e-13 * scale)
         np.testing.assert_allclose(

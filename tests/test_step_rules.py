@@ -89,6 +89,100 @@ def test_non_finite_trial_is_rejected_and_the_best_point_returned():
     assert 0.5 * d.U @ H @ d.U - B @ d.U < J0
 
 
+def test_gbb_steps_by_hand_on_a_quadratic():
+    """First trial K, accepted by the test; then the BB1 quotient; a final cost-only search
+    along the last gradient; gradients only at accepted points."""
+    q, K, U0 = Quadratic(), 0.05, np.array([2.0, -1.0])
+    rule = sr.make_rule("gbb", K)
+    d = sr.descend(rule, q, U0, 3)
+    J = lambda U: 0.5 * U @ H @ U - B @ U  # noqa: E731
+    g0 = H @ U0 - B
+    U1 = U0 - K * g0
+    assert J(U1) <= J(U0) - sr.ARMIJO_C * K * (g0 @ g0)  # K is accepted at once
+    g1 = H @ U1 - B
+    s, y = U1 - U0, g1 - g0
+    a1 = (s @ s) / (s @ y)
+    assert sr.BB_MIN < a1 < sr.BB_MAX
+    U2 = U1 - a1 * g1
+    g2 = H @ U2 - B
+    s, y = U2 - U1, g2 - g1
+    a2 = (s @ s) / (s @ y)
+    U3 = U2 - a2 * g2  # the final search: no gradient there
+    P = _grad_points(q)
+    np.testing.assert_array_equal(P[1], U1)
+    np.testing.assert_allclose(P[2], U2, rtol=0, atol=1e-15)
+    costs = [U for kind, U in q.points if kind == "cost"]
+    np.testing.assert_allclose(costs[-1], U3, rtol=0, atol=1e-15)
+    assert d.grad_evals == 3 and d.cost_evals == 3 and d.steps == 2
+    np.testing.assert_allclose(d.U, U3, rtol=0, atol=1e-15)  # the best point: J(U3) < J(U2)
+    assert rule.alpha == pytest.approx(a2, rel=1e-12)  # remembered for the next control step
+
+
+def test_gbb_backtrack_is_the_interpolated_minimiser_and_the_floor_stops():
+    # J = ½·10·|u|², u0 = (1, 0), g = (10, 0): K = 1 gives J(1) = 405; the parabola through
+    # J(0) = 5, J'(0) = −|g|² = −100 and J(1) has its minimiser at 0.5·1·100/(405 − 5 + 100)
+    # = 0.1, inside [σ1, σ2]·1: the exact line minimiser u = 0, J = 0 (accepted).  There
+    # g = 0: the predicted decrease α|g|² = 0 is at the floor, the step ends early.
+    q = Quadratic(np.diag([10.0, 10.0]), np.zeros(2))
+    rule = sr.make_rule("gbb", 1.0)
+    d = sr.descend(rule, q, np.array([1.0, 0.0]), 10)
+    tried = [U[0] for kind, U in q.points if kind == "cost"]
+    assert tried == [1.0 - 10.0, 1.0 - 0.1 * 10.0]
+    assert d.grad_evals == 2 and d.cost_evals == 2 and d.steps == 1  # at most the budget
+    assert rule.stalled
+    np.testing.assert_array_equal(d.U, np.zeros(2))
+
+
+def test_gbb_safeguards_clip_nonfinite_and_no_curvature():
+    # the interpolated backtrack is kept in [σ1 α, σ2 α]: J = ½·1000·u², u0 = 1, α = 1 puts
+    # the parabola's minimiser at 1e-3 (the exact one), below σ1·α: σ1 is tried next
+    q = Quadratic(np.diag([1000.0, 1000.0]), np.zeros(2))
+    sr.descend(sr.make_rule("gbb", 1.0), q, np.array([1.0, 0.0]), 2)
+    tried = [U[0] for kind, U in q.points if kind == "cost"]
+    assert tried[:2] == [1.0 - 1000.0, 1.0 - sr.GBB_SIGMA1 * 1000.0]
+    # a non-finite J: × σ2 until finite
+    rule = sr.make_rule("gbb", 1.0)
+    q = Quadratic(np.diag([1.0, 1.0]), np.array([1e3, 0.0]), bound=1.5)
+    # first trial u = 0 − 1·(−1e3) = 1e3 > bound: J = inf
+    d = sr.descend(rule, q, np.zeros(2), 2)
+    tried = [U[0] for kind, U in q.points if kind == "cost"]
+    alphas = [u / 1e3 for u in tried]
+    assert alphas[:2] == [1.0, sr.GBB_SIGMA2]
+    assert all(a1 == a0 * sr.GBB_SIGMA2 for a0, a1 in zip(alphas, alphas[1:9], strict=False))
+    assert np.isfinite(q.cost(d.U))
+    # sᵀy ≤ 0 (no positive curvature along s): the step just accepted, clipped
+    rule = sr.make_rule("gbb", 0.07)
+    it0 = sr.Iterate(np.zeros(2), 0.0, np.array([1.0, 0.0]))
+    rule.start(it0)
+    rule.accepted = 0.07
+    rule.update(it0, sr.Iterate(np.array([1.0, 0.0]), -1.0, np.array([0.5, 0.0])))
+    assert rule.alpha == 0.07
+    rule.accepted = 5.0
+    rule.update(it0, sr.Iterate(np.array([1.0, 0.0]), -2.0, np.array([0.5, 0.0])))
+    assert rule.alpha == sr.BB_MAX
+    # huge curvature: the quotient clipped up to BB_MIN
+    rule.update(it0, sr.Iterate(np.array([1.0, 0.0]), -3.0, np.array([1.0 + 1e6, 0.0])))
+    assert rule.alpha == sr.BB_MIN
+    # GLL reference of the test: the max of the last GBB_MEMORY accepted costs
+    assert rule.history == [0.0, -1.0, -2.0, -3.0]
+
+
+def test_gbb_never_returns_worse_than_the_warm_start_deep_in_a_potential(robot):
+    """A state the fixed K = 0.3 step blows up at: every gbb plan is no worse than the warm
+    start, and the evaluation budget holds."""
+    c = build_controller("pmp", resolve({"K": 0.3, "step": "gbb"}), robot)
+    pr = c.problem
+    rng = np.random.default_rng(2)
+    C = robot.singular_points()
+    for k in range(10):
+        x0 = np.array([*C[k % len(C)] + rng.normal(0, 0.1, 2), *rng.normal(0, 1, 2)])
+        xdot_d = rng.normal(0, 1, 2)
+        warm = shift_plan(rng.normal(0, 5, (pr.cfg.N, 2)))
+        d = sr.descend(c.rule, sr.ProblemOracle(pr, x0, xdot_d), warm, 10)
+        assert d.grad_evals <= 10
+        assert pr.cost(x0, xdot_d, d.U) <= pr.cost(x0, xdot_d, warm)
+
+
 def test_armijo_halves_a_too_long_step_and_remembers():
     # 1-D in effect: J = ½·10·u², u0 = 1, g = 10; alpha = 1, 0.5, 0.25 fail, 0.125 passes
     Hs = np.diag([10.0, 10.0])
@@ -155,6 +249,7 @@ def test_nesterov_momentum_and_restart_on_a_cost_increase():
 
 @pytest.mark.parametrize("name", sr.RULES)
 def test_every_rule_spends_exactly_its_budget(name):
+    # (gbb would stop early at the rounding floor of J; not reached here in 7 evaluations)
     for budget in (1, 2, 7):
         q = Quadratic()
         d = sr.descend(sr.make_rule(name, 0.05), q, np.array([2.0, -1.0]), budget)

@@ -418,7 +418,8 @@ def descend(
 @dataclass
 class ProblemOracle:
     """:class:`Oracle` of a :class:`~mpc_bench.problem.Problem` at one (x_0, ẋ_d): the
-    condensed cost-and-gradient with the free response computed once."""
+    condensed cost-and-gradient and cost-only evaluations with the free response computed
+    once."""
 
     problem: Any
     x0: np.ndarray
@@ -429,7 +430,8 @@ class ProblemOracle:
         self.Z0 = self.problem.free_response(self.x0)
 
     def cost(self, U):
-        return self.problem.cost(self.x0, self.xdot_d, U)
+        # the condensed cost-only pass (equal to Problem.cost to rounding, a third of its time)
+        return self.problem.cost_z(self.Z0, self.xdot_d, U)
 
     def cost_grad(self, U):
         return self.problem.cost_grad_z(self.Z0, self.xdot_d, U)
