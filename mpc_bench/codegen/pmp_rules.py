@@ -1,4 +1,4 @@
-"""The ``pmp`` control step with a step-width rule (bb, armijo, adaptive, nesterov) in C.
+"""The ``pmp`` control step with a step-width rule (bb, gbb, armijo, adaptive, nesterov) in C.
 
 The numerics are those of :func:`mpc_bench.controllers.step_rules.descend` (gradient descent on
 the discrete PMP, eq. 23-24) with the rules of that module, in C:
@@ -14,11 +14,13 @@ the discrete PMP, eq. 23-24) with the rules of that module, in C:
   numpy loop's, in the same order, so the plans agree to rounding and the evaluation counts
   exactly (tests/test_pmp_rules_compiled.py).
 
-One library holds all four rules (the rule is an input, as are K, the budget and the rule
+One library holds all five rules (the rule is an input, as are K, the budget and the rule
 constants, written from :mod:`~mpc_bench.controllers.step_rules` so that it stays the one place
 defining them).  The rule state that persists across control steps (armijo's and nesterov's
 remembered α, adaptive's interval centre s) is an input and an output: it lives in the
-controller's rule object.  bb remembers nothing across steps (α starts at K every step).
+controller's rule object, as is gbb's remembered BB step (its GLL history of accepted costs
+lives in the driver, a ring of at most 64).  bb remembers nothing across steps (α starts at K
+every step).
 """
 
 from __future__ import annotations

@@ -12,6 +12,21 @@ inside its trial (a line search); they are counted apart.
 - ``bb``: Barzilai-Borwein, the long step α = sᵀs / sᵀy (s, y: change of U and of ∇J) clipped to
   [:data:`BB_MIN`, :data:`BB_MAX`]; the first step and any step after a non-positive curvature
   sᵀy ≤ 0 use K.  Non-monotone, so the best evaluated iterate is returned.
+- ``gbb``: Raydan's globalised BB (Raydan 1997; the line search of Grippo-Lampariello-Lucidi
+  1986) in the variant measured best here.  Trial U − α∇J with α the BB1 quotient sᵀs / sᵀy
+  clipped to [:data:`BB_MIN`, :data:`BB_MAX`] (sᵀy ≤ 0: the last accepted step, clipped); it
+  is accepted when J(U − α∇J) ≤ max(J of the last :data:`GBB_MEMORY` accepted iterates) −
+  c·α|∇J|² (c = :data:`ARMIJO_C`; ``GBB_MEMORY`` = 1 makes it monotone), else α is replaced by
+  the minimiser of the parabola through J(0), J'(0) = −|∇J|² and J(α),
+  α² |∇J|² / (2 (J(α) − J(0) + α|∇J|²)), kept in [σ1 α, σ2 α] (:data:`GBB_SIGMA1`,
+  :data:`GBB_SIGMA2`; × σ2 when J(α) is not finite or the parabola not convex), at most
+  :data:`MAX_BACKTRACKS` cost-only trials.  The gradient is evaluated at accepted points only,
+  so a too-long BB step costs cost evaluations, never budget.  Memory: the first trial of a
+  control step is the last BB step of the previous one (K at the first step of a run).  After
+  the last gradient one more search along it (cost evaluations only) takes the step ``fixed``
+  takes unevaluated.  The step ends early when the predicted decrease α|∇J|² is at most
+  :data:`GBB_FLOOR`·max(1, |J|) (converged to the rounding floor of J: a test there would
+  decide on rounding noise), so it spends at most, not exactly, the budget.
 - ``armijo``: backtracking on the sufficient decrease J(U − αg) ≤ J − c·α·|g|² (halve on
   failure), the accepted step doubled as the next first trial and remembered across control
   steps (start K).
