@@ -35,7 +35,8 @@ from .records import RunRecord
 def _replay(rule_name, K, problem, x0, xdot_d, warm, budget) -> tuple[list[float], list[float]]:
     """(J of the plan the rule would return after each gradient evaluation, elapsed time) of
     one descent through the shared loop (the best point so far; for ``fixed`` its iterate one
-    unevaluated step on, as the controller returns it)."""
+    unevaluated step on, as the controller returns it; the last entry is the plan returned,
+    which for ``gbb`` includes its final cost-only search)."""
     Js: list[float] = []
     ts: list[float] = []
 
@@ -47,10 +48,13 @@ def _replay(rule_name, K, problem, x0, xdot_d, warm, budget) -> tuple[list[float
             Js.append(ev.best_J)
 
     t0 = time.perf_counter()
-    descend(make_rule(rule_name, K), ProblemOracle(problem, x0, xdot_d), warm, budget, observe)
+    d = descend(make_rule(rule_name, K), ProblemOracle(problem, x0, xdot_d), warm, budget, observe)
+    t_end = time.perf_counter() - t0
     while len(Js) < budget:  # a rule that stopped early keeps its plan
         Js.append(Js[-1])
         ts.append(ts[-1])
+    if rule_name != "fixed":  # the plan returned (gbb's final cost-only search moves it)
+        Js[-1], ts[-1] = problem.cost(x0, xdot_d, d.U), max(ts[-1], t_end)
     return Js, ts
 
 
