@@ -202,7 +202,9 @@ def test_replay_equals_numpy(scenario, rule):
     (plans' costs equal to 1e-13, plans up to 3e-8 apart): bb 197 of 800 (fig5) and 133 of 500
     (trap), adaptive 611 of 800 (fig5): a converged bb / adaptive descent compares costs that
     differ by ulps on many steps, so these are not rare, and each is checked for equal cost.
-    One amplified step (bb, trap, step 254, 2.8e-10 with A = 1.8e7).
+    One amplified step (bb, trap, step 254, 2.8e-10 with A = 1.8e7).  gbb: every plan within
+    1e-10 but 4 steps of fig5 decided at the floor (plans 3.7e-10 apart), none amplified; its
+    stop at the rounding floor of J keeps it from comparing costs that differ by ulps.
     """
     r = replay(scenario, rule)
     assert r["plain_max"] <= PLAN_RTOL
