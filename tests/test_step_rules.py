@@ -49,6 +49,16 @@ def _grad_points(q):
     return [U for kind, U in q.points if kind == "grad"]
 
 
+def _states_near_singular_points(robot, N, seed, n):
+    """n random (x_0, ẋ_d, warm start) next to the singular points, deep in a potential."""
+    rng = np.random.default_rng(seed)
+    C = robot.singular_points()
+    for k in range(n):
+        x0 = np.array([*C[k % len(C)] + rng.normal(0, 0.1, 2), *rng.normal(0, 1, 2)])
+        xdot_d = rng.normal(0, 1, 2)
+        yield x0, xdot_d, shift_plan(rng.normal(0, 5, (N, 2)))
+
+
 def test_bb_second_step_is_the_bb_quotient_exactly():
     q, K, U0 = Quadratic(), 0.05, np.array([2.0, -1.0])
     d = sr.descend(sr.make_rule("bb", K), q, U0, 3)
@@ -172,12 +182,7 @@ def test_gbb_never_returns_worse_than_the_warm_start_deep_in_a_potential(robot):
     start, and the evaluation budget holds."""
     c = build_controller("pmp", resolve({"K": 0.3, "step": "gbb"}), robot)
     pr = c.problem
-    rng = np.random.default_rng(2)
-    C = robot.singular_points()
-    for k in range(10):
-        x0 = np.array([*C[k % len(C)] + rng.normal(0, 0.1, 2), *rng.normal(0, 1, 2)])
-        xdot_d = rng.normal(0, 1, 2)
-        warm = shift_plan(rng.normal(0, 5, (pr.cfg.N, 2)))
+    for x0, xdot_d, warm in _states_near_singular_points(robot, pr.cfg.N, 2, 10):
         d = sr.descend(c.rule, sr.ProblemOracle(pr, x0, xdot_d), warm, 10)
         assert d.grad_evals <= 10
         assert pr.cost(x0, xdot_d, d.U) <= pr.cost(x0, xdot_d, warm)
@@ -271,12 +276,7 @@ def _old_pmp_loop(pr, x0, xdot_d, warm, K, iterations):
 def test_fixed_rule_is_bit_identical_to_the_old_loop(robot, K):
     c = build_controller("pmp", resolve({"K": K}), robot)
     pr = c.problem
-    rng = np.random.default_rng(1)
-    C = robot.singular_points()
-    for k in range(20):
-        x0 = np.array([*C[k % len(C)] + rng.normal(0, 0.1, 2), *rng.normal(0, 1, 2)])
-        xdot_d = rng.normal(0, 1, 2)
-        warm = shift_plan(rng.normal(0, 5, (pr.cfg.N, 2)))
+    for x0, xdot_d, warm in _states_near_singular_points(robot, pr.cfg.N, 1, 20):
         J_old, U_old = _old_pmp_loop(pr, x0, xdot_d, warm, K, 10)
         d = sr.descend(sr.make_rule("fixed", K), sr.ProblemOracle(pr, x0, xdot_d), warm, 10)
         assert d.J_start == J_old

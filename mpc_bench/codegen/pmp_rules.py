@@ -137,6 +137,17 @@ static void pr_shift(const casadi_real* U_prev, casadi_real* U) {
   }
 }
 
+/* GLL reference: the max of the last `memory` of the n accepted costs in the ring */
+static casadi_real pr_gll_ref(const casadi_real* hist, casadi_int n, casadi_int memory) {
+  casadi_real J_ref = hist[(n - 1) % PR_GBB_MAXMEM], h;
+  casadi_int i;
+  for (i = 2; i <= memory && i <= n; ++i) {
+    h = hist[(n - i) % PR_GBB_MAXMEM];
+    if (h > J_ref) J_ref = h;
+  }
+  return J_ref;
+}
+
 /* GlobalBB.trial: the GLL line search along -g from U (cost evaluations only); 1 found (Ut, Jt),
    0 none (alpha left at the last trial, floored), -1 evaluation error */
 static int pr_gbb_search(pr_counter* ev, const casadi_real* U, const casadi_real* g,
@@ -293,12 +304,7 @@ CASADI_SYMBOL_EXPORT int pmp_rule_step(const casadi_real** arg, casadi_real** re
       pr_copy(xn, x);
       Jx = Jt;
     } else if (rule == 5) {
-      /* GLL reference: the max of the last `memory` accepted costs (Python max: first of equals) */
-      J_ref = hist[(n_hist - 1) % PR_GBB_MAXMEM];
-      for (i = 2; i <= memory && i <= n_hist; ++i) {
-        casadi_real h = hist[(n_hist - i) % PR_GBB_MAXMEM];
-        if (h >= J_ref) J_ref = h;
-      }
+      J_ref = pr_gll_ref(hist, n_hist, memory);
       r = pr_gbb_search(&ev, U, g, J, J_ref, &alpha, &accepted, Ut, &Jt, opt);
       if (r < 0) return 1;
       if (r == 0) { stalled = 1; break; }
@@ -340,11 +346,7 @@ CASADI_SYMBOL_EXPORT int pmp_rule_step(const casadi_real** arg, casadi_real** re
   }
   /* gbb's final: one more search along the last gradient, cost evaluations only */
   if (rule == 5 && !stalled) {
-    J_ref = hist[(n_hist - 1) % PR_GBB_MAXMEM];
-    for (i = 2; i <= memory && i <= n_hist; ++i) {
-      casadi_real h = hist[(n_hist - i) % PR_GBB_MAXMEM];
-      if (h >= J_ref) J_ref = h;
-    }
+    J_ref = pr_gll_ref(hist, n_hist, memory);
     if (pr_gbb_search(&ev, U, g, J, J_ref, &alpha, &accepted, Ut, &Jt, opt) < 0) return 1;
   }
   /* rule.final: the lowest-cost point evaluated, else the iterate */
