@@ -205,7 +205,8 @@ class BarzilaiBorwein(StepRule):
 
 
 class GlobalBB(StepRule):
-    """BB1 step under a non-monotone GLL line search (Raydan's GBB), see the module docstring."""
+    """U ← U − α∇J (eq. 23-24), α the BB1 step under the GLL line search of Raydan's GBB with
+    memory :data:`GBB_MEMORY` (1: monotone); the variant and its safeguards: module docstring."""
 
     name = "gbb"
     needs_cost = False  # the line search already knows J at the accepted point
