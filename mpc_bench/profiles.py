@@ -70,7 +70,7 @@ def convergence_profiles(
 
     rows = []
     for sc in scenarios:
-        out = run_cell(sc, "pmp", {"K": K, "iterations": budget}, keep_steps=True)
+        out = run_cell(sc, "pmp", {"K": K, "iterations": budget}, keep_plans=True)
         tr = out.trace
         robot = load_undercarriage(out.scenario.robot)
         ctrl = build_controller("pmp", out.settings, robot)

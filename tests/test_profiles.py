@@ -54,3 +54,16 @@ def test_replay_records_one_value_per_evaluation(robot):
 def test_profiles_command_needs_something_to_do(capsys):
     assert main(["profiles"]) == 2
     assert "nothing to do" in capsys.readouterr().err
+
+
+def test_convergence_profiles_replay_the_recorded_plans():
+    """The replay needs the closed loop's plan at every step (the warm start of state k is the
+    plan of step k − 1): one row per state, rule and evaluation."""
+    from conftest import short_scenario
+
+    sc = short_scenario(duration=0.5)
+    rows = profiles.convergence_profiles([sc], every=10, budget=3, rules=("fixed", "gbb"))
+    steps = sorted({r["step"] for r in rows})
+    assert steps == [10, 20]
+    assert len(rows) == 2 * 2 * 3
+    assert all(math.isfinite(r["gap_rel"]) for r in rows)
