@@ -12,6 +12,21 @@ inside its trial (a line search); they are counted apart.
 - ``bb``: Barzilai-Borwein, the long step α = sᵀs / sᵀy (s, y: change of U and of ∇J) clipped to
   [:data:`BB_MIN`, :data:`BB_MAX`]; the first step and any step after a non-positive curvature
   sᵀy ≤ 0 use K.  Non-monotone, so the best evaluated iterate is returned.
+- ``gbb``: Raydan's globalised BB (Raydan 1997; the line search of Grippo-Lampariello-Lucidi
+  1986) in the variant measured best here.  Trial U − α∇J with α the BB1 quotient sᵀs / sᵀy
+  clipped to [:data:`BB_MIN`, :data:`BB_MAX`] (sᵀy ≤ 0: the last accepted step, clipped); it
+  is accepted when J(U − α∇J) ≤ max(J of the last :data:`GBB_MEMORY` accepted iterates) −
+  c·α|∇J|² (c = :data:`ARMIJO_C`; ``GBB_MEMORY`` = 1 makes it monotone), else α is replaced by
+  the minimiser of the parabola through J(0), J'(0) = −|∇J|² and J(α),
+  α² |∇J|² / (2 (J(α) − J(0) + α|∇J|²)), kept in [σ1 α, σ2 α] (:data:`GBB_SIGMA1`,
+  :data:`GBB_SIGMA2`; × σ2 when J(α) is not finite or the parabola not convex), at most
+  :data:`MAX_BACKTRACKS` cost-only trials.  The gradient is evaluated at accepted points only,
+  so a too-long BB step costs cost evaluations, never budget.  Memory: the first trial of a
+  control step is the last BB step of the previous one (K at the first step of a run).  After
+  the last gradient one more search along it (cost evaluations only) takes the step ``fixed``
+  takes unevaluated.  The step ends early when the predicted decrease α|∇J|² is at most
+  :data:`GBB_FLOOR`·max(1, |J|) (converged to the rounding floor of J: a test there would
+  decide on rounding noise), so it spends at most, not exactly, the budget.
 - ``armijo``: backtracking on the sufficient decrease J(U − αg) ≤ J − c·α·|g|² (halve on
   failure), the accepted step doubled as the next first trial and remembered across control
   steps (start K).
@@ -43,7 +58,7 @@ from typing import Any, ClassVar, Protocol
 import numpy as np
 
 #: the rules, in the order `mpc-bench list` shows them
-RULES = ("fixed", "bb", "armijo", "adaptive", "nesterov")
+RULES = ("fixed", "bb", "gbb", "armijo", "adaptive", "nesterov")
 
 BB_MIN, BB_MAX = 1e-3, 0.5  #: clip of the Barzilai-Borwein step (Hessian eigenvalues 2-1000)
 ARMIJO_C = 1e-4  #: sufficient-decrease constant (as acados and the sqp line search)
@@ -53,6 +68,9 @@ MAX_BACKTRACKS = 30  #: cost-only trials per line search
 ADAPTIVE_W = 0.5  #: trial steps (1 − w, 1, 1 + w)·s of the adaptive rule
 ADAPTIVE_KAPPA = 2.0  #: interval scaling when the parabola's minimiser lands on an edge
 ADAPTIVE_EDGE = 0.05  #: "on an edge": within this fraction of the interval width
+GBB_MEMORY = 1  #: GLL reference: the max of the last M accepted costs (1: monotone)
+GBB_FLOOR = 1e-13  #: gbb stops when its predicted decrease α|g|² ≤ this × max(1, |J|)
+GBB_SIGMA1, GBB_SIGMA2 = 0.1, 0.5  #: safeguard of the interpolated backtrack, [σ1 α, σ2 α]
 
 
 class Oracle(Protocol):
@@ -198,6 +216,71 @@ class BarzilaiBorwein(StepRule):
         self.alpha *= 0.5
 
 
+class GlobalBB(StepRule):
+    """U ← U − α∇J (eq. 23-24), α the BB1 step under the GLL line search of Raydan's GBB with
+    memory :data:`GBB_MEMORY` (1: monotone); the variant and its safeguards: module docstring."""
+
+    name = "gbb"
+    needs_cost = False  # the line search already knows J at the accepted point
+
+    def reset(self):
+        self.alpha = self.K  # the first trial of a run; then the last BB step (memory)
+
+    def start(self, it):
+        self.history = [it.J]
+        self.stalled = False
+
+    def trial(self, it, ev):
+        gg = float(np.vdot(it.g, it.g))
+        J_ref = max(self.history[-GBB_MEMORY:])  # GLL: the worst of the last M accepted
+        alpha = self.alpha
+        if alpha * gg <= GBB_FLOOR * max(1.0, abs(it.J)):
+            # the predicted decrease is at the rounding floor of J: converged; a search here
+            # would decide on rounding noise (and spend its backtracks on it)
+            self.stalled = True
+            return None
+        for _ in range(MAX_BACKTRACKS):
+            U = it.U - alpha * it.g
+            J = ev.cost(U)
+            if J <= J_ref - ARMIJO_C * alpha * gg:  # False for nan
+                self.accepted = alpha
+                return U, J
+            # backtrack to the minimiser of the parabola through J(0), J'(0) = −|g|² and
+            # J(α), kept in [σ1 α, σ2 α] (Raydan 1997); a non-finite J: × σ2
+            curv = J - it.J + alpha * gg
+            if math.isfinite(J) and curv > 0:
+                alpha = min(
+                    max(0.5 * alpha * alpha * gg / curv, GBB_SIGMA1 * alpha), GBB_SIGMA2 * alpha
+                )
+            else:
+                alpha *= GBB_SIGMA2
+            if alpha < ALPHA_MIN:
+                break
+        self.alpha = max(alpha, ALPHA_MIN)
+        self.stalled = True
+        return None
+
+    def update(self, old, new):
+        s, y = new.U - old.U, new.g - old.g
+        sy = float(np.vdot(s, y))
+        if sy > 0:
+            self.alpha = min(max(float(np.vdot(s, s)) / sy, BB_MIN), BB_MAX)
+        else:  # no positive curvature along s: retry the step just accepted
+            self.alpha = min(max(self.accepted, BB_MIN), BB_MAX)
+        self.history.append(new.J)
+        return new
+
+    def reject(self, it):
+        self.alpha *= 0.5
+
+    def final(self, it, ev):
+        # the last gradient would go unused: one more search along it, cost evaluations only
+        # (a found point enters the best-point bookkeeping of the counter)
+        if not self.stalled:
+            self.trial(it, ev)
+        return ev.best_U if ev.best_U is not None else it.U
+
+
 class Armijo(StepRule):
     """Backtracking (halve) on J(U − αg) ≤ J − c·α|g|²; the accepted α doubled next time."""
 
@@ -307,7 +390,7 @@ class Nesterov(StepRule):
 
 
 _RULES: dict[str, type[StepRule]] = {
-    r.name: r for r in (Fixed, BarzilaiBorwein, Armijo, Adaptive, Nesterov)
+    r.name: r for r in (Fixed, BarzilaiBorwein, GlobalBB, Armijo, Adaptive, Nesterov)
 }
 
 
@@ -372,7 +455,8 @@ def descend(
 @dataclass
 class ProblemOracle:
     """:class:`Oracle` of a :class:`~mpc_bench.problem.Problem` at one (x_0, ẋ_d): the
-    condensed cost-and-gradient with the free response computed once."""
+    condensed cost-and-gradient and cost-only evaluations with the free response computed
+    once."""
 
     problem: Any
     x0: np.ndarray
@@ -383,7 +467,8 @@ class ProblemOracle:
         self.Z0 = self.problem.free_response(self.x0)
 
     def cost(self, U):
-        return self.problem.cost(self.x0, self.xdot_d, U)
+        # the condensed cost-only pass (equal to Problem.cost to rounding, a third of its time)
+        return self.problem.cost_z(self.Z0, self.xdot_d, U)
 
     def cost_grad(self, U):
         return self.problem.cost_grad_z(self.Z0, self.xdot_d, U)
