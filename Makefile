@@ -29,12 +29,12 @@ bench: $(STAMP)
 	$(THREADS) $(BIN)/mpc-bench bench --out results
 
 # The constrained variant: potentials only vs limits only vs both, and the QP backends on the
-# constrained QPs (README, "Constrained variant"); pmp with the bb rule, which holds the limits.
+# constrained QPs (README, "Constrained variant"); pmp with the gbb rule, which holds the limits.
 LIMITS_SCENARIOS := fig4_four_targets,fig5_singular_passes,joystick_random,trap,track_person_singular
 bench-limits: $(STAMP)
 	$(THREADS) $(BIN)/mpc-bench bench --out results/limits --scenarios $(LIMITS_SCENARIOS) \
 	  --controllers pmp,ipopt,fatrop,sqp,sqp-rti,pf --backends numpy --gap-every 10 \
-	  --config default --config limits --config limits-nopot --set step=bb
+	  --config default --config limits --config limits-nopot --set step=gbb
 
 regress: $(STAMP)
 	$(THREADS) $(BIN)/mpc-bench regress
