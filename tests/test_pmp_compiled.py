@@ -1,4 +1,8 @@
-"""``pmp`` with ``backend=c``: the compiled step equals the numpy step (mpc_bench.codegen.pmp_step).
+"""``pmp`` with ``backend=c``: the compiled step equals the numpy step.
+
+The controller's fixed step is the hand-written kernel (mpc_bench.codegen.pmp_hand: ẋ_d, the
+shift, the descent and the divergence test in one C call); the CasADi-generated step
+(mpc_bench.codegen.pmp_step) is its cross-check, held to the same bounds against numpy.
 
 Tolerances, and why (measured values in the test docstrings):
 
@@ -16,6 +20,7 @@ Tolerances, and why (measured values in the test docstrings):
 from __future__ import annotations
 
 import functools
+import math
 
 import casadi as ca
 import numpy as np
@@ -24,10 +29,12 @@ from conftest import STATES, TARGETS
 
 from mpc_bench.casadi_model import cost_expr
 from mpc_bench.codegen import build, compiler_status
+from mpc_bench.codegen.pmp_hand import PMPHandKernel
+from mpc_bench.codegen.pmp_step import PMPStepKernel
 from mpc_bench.controllers import build_controller
 from mpc_bench.controllers.base import shift_plan
 from mpc_bench.errors import ConfigError, SolverNotFound
-from mpc_bench.problem import Problem
+from mpc_bench.problem import POLE_BAND, Problem, desired_velocity
 from mpc_bench.robot import load_undercarriage
 from mpc_bench.run import run_cell
 from mpc_bench.scenario import list_scenarios
@@ -40,6 +47,22 @@ PLAN_RTOL = 1e-10
 #: most 4e-17 · A on the shipped scenarios)
 ROUNDING = 1e-15
 COST_RTOL = 1e-12
+
+
+def _set_warm_plan(ctrl, U) -> None:
+    """Make ``U`` the plan the compiled controller shifts into its next warm start."""
+    ctrl._hand.U_prev[:] = np.ravel(U)
+
+
+def _hand(ctrl) -> PMPHandKernel:
+    """A hand kernel of its own for the controller's problem (not the controller's buffers)."""
+    return PMPHandKernel(
+        ctrl.cfg,
+        ctrl.problem.C,
+        K=ctrl.K,
+        iterations=ctrl.evaluations,
+        diverge_factor=ctrl.diverge_factor,
+    )
 
 
 def _pair(robot, **overrides):
@@ -138,6 +161,9 @@ def test_steps_equal_numpy(robot, i):
     for _ in range(3):
         rn, rc = n.step(STATES[i], TARGETS[i]), c.step(STATES[i], TARGETS[i])
         assert rn.status == rc.status == "ok"
+        assert rc.iterations == rn.iterations == 10 and rc.info == rn.info  # evaluation counts
+        np.testing.assert_allclose(rc.xdot_d, rn.xdot_d, rtol=1e-15, atol=0)
+        np.testing.assert_array_equal(rc.u, rc.U[0])
         _, A = check_plan(n, STATES[i], rn.xdot_d, warm, rc.U, rn.U)
         assert rc.cost == pytest.approx(c.eval_problem.cost(STATES[i], rc.xdot_d, rc.U), rel=1e-12)
         if A == 1.0:  # plans equal to 1e-10: so are the predictions and the costs
@@ -145,7 +171,7 @@ def test_steps_equal_numpy(robot, i):
             np.testing.assert_allclose(rc.X, rn.X, rtol=0, atol=PLAN_RTOL * scale)
             assert rc.cost == pytest.approx(rn.cost, rel=1e-9)
         warm = shift_plan(rn.U)
-        c._U = rn.U.copy()  # the same warm start for the next step, as in the replay
+        _set_warm_plan(c, rn.U)  # the same warm start for the next step, as in the replay
 
 
 @pytest.mark.parametrize("overrides", [{"iterations": 3, "potential": "original"}, {"K": 0.02}])
@@ -157,6 +183,64 @@ def test_other_settings_equal_numpy(robot, overrides):
         assert rc.iterations == rn.iterations == overrides.get("iterations", 10)
         check_plan(n, STATES[i], rn.xdot_d, np.zeros((16, 2)), rc.U, rn.U)
         assert rc.cost == pytest.approx(rn.cost, rel=1e-9)
+
+
+def test_hand_desired_velocity_equals_numpy(robot):
+    """ẋ_d of eq. 18-22 in C: the wrap (across ±π too), the pole band, the saturation."""
+    c = build_controller("pmp", resolve({"backend": "c"}), robot)
+    hand = _hand(c)
+    rng = np.random.default_rng(7)
+    pole = 0.5 * math.pi - POLE_BAND
+    cases = [((3.1, 0.2, 0, 0), (-3.1, 0.1)), ((-3.1, 0.2, 0, 0), (3.1, 0.3)),
+             ((0.0, 0.0, 0, 0), (math.pi, 0.0)), ((0.0, 0.0, 0, 0), (-math.pi, 0.0)),
+             ((1.0, 1.0, 0, 0), (2.0, pole)), ((1.0, 1.0, 0, 0), (2.0, np.nextafter(pole, 2))),
+             ((0.1, 0.0, 0, 0), (0.2, 0.05))]  # fmt: skip
+    for _ in range(300):
+        x = (rng.uniform(-4, 4), rng.uniform(-1.6, 1.6), 0.0, 0.0)
+        cases.append((x, (rng.uniform(-4, 4), rng.choice([rng.uniform(-1.6, 1.6), 1.55]))))
+    for x0, target in cases:
+        xd_n = desired_velocity(np.array(x0), target, c.cfg)
+        xd_h = hand(np.array(x0, dtype=float), target, np.zeros((16, 2)))[1]
+        np.testing.assert_array_max_ulp(xd_h, xd_n, maxulp=1)  # hypot: libm against Python's
+
+
+@pytest.mark.parametrize("i", range(len(STATES)))
+def test_hand_kernel_and_generated_kernel_agree_with_numpy(robot, i):
+    """The cross-check: both compiled fixed steps, from one warm start, against numpy."""
+    n, c = _pair(robot)
+    generated = PMPStepKernel(c.cfg, c.problem.C, c.evaluations)
+    U_prev = np.random.default_rng(i).normal(size=(16, 2))
+    xd = desired_velocity(STATES[i], TARGETS[i], c.cfg)
+    U_h, _, Jw_h, Jf_h, diverged = _hand(c)(STATES[i], TARGETS[i], U_prev)
+    U_g, warm, Jw_g, Jf_g = generated(STATES[i], xd, U_prev, c.K)
+    n._U = U_prev
+    U_n, warm_n, Jw_n = n._descend(STATES[i], xd)[:3]
+    np.testing.assert_array_equal(warm, warm_n)
+    assert not diverged
+    for U, Jw, Jf in ((U_h, Jw_h, Jf_h), (U_g, Jw_g, Jf_g)):
+        check_plan(n, STATES[i], xd, warm_n, U, U_n)
+        assert Jw == pytest.approx(Jw_n, rel=COST_RTOL)
+        assert Jf == pytest.approx(n.smoothed_cost(STATES[i], xd, U), rel=COST_RTOL)
+
+
+def test_non_finite_state_diverges_like_numpy(robot):
+    n, c = _pair(robot)
+    _set_warm_plan(c, n.step(STATES[1], TARGETS[1]).U)
+    x0 = np.array([np.nan, 0.2, 0.0, 0.0])
+    rn, rc = n.step(x0, TARGETS[1]), c.step(x0, TARGETS[1])
+    assert rn.status == rc.status == "diverged"
+    np.testing.assert_array_equal(rc.U, rn.U)  # both: the shifted previous plan
+    np.testing.assert_array_equal(rc.u, rn.u)
+
+
+def test_original_potential_at_a_singular_point_is_floored_like_numpy(robot):
+    """R_FLOOR: a predicted state on a singular point keeps the original potential finite."""
+    n, c = _pair(robot, potential="original", iterations=3)
+    C = n.problem.C
+    x0 = np.array([C[1, 0], C[1, 1], 0.0, 0.0])
+    rn, rc = n.step(x0, (C[1, 0], C[1, 1])), c.step(x0, (C[1, 0], C[1, 1]))
+    assert rn.status == rc.status
+    check_plan(n, x0, rn.xdot_d, np.zeros((16, 2)), rc.U, rn.U)
 
 
 def test_divergence_falls_back_like_numpy(robot):
@@ -177,32 +261,52 @@ def test_reset_forgets_the_warm_start(robot):
 
 # ---------------------------------------------------------------------------- replay, slow
 def replay(scenario: str) -> dict:
-    """Run numpy ``pmp`` in closed loop on ``scenario``, replay every step through the kernel."""
+    """Run numpy ``pmp`` in closed loop on ``scenario``, replay every step through the hand
+    kernel (from the recorded state and set point: ẋ_d too is its own) and through the
+    CasADi-generated step (from the recorded ẋ_d)."""
     out = run_cell(scenario, "pmp", keep_plans=True)
     tr, settings = out.trace, out.settings
     robot = load_undercarriage(out.scenario.robot)
     n = build_controller("pmp", settings, robot)
-    c = build_controller("pmp", {**settings, "backend": "c"}, robot)
+    hand = _hand(n)
+    generated = PMPStepKernel(n.cfg, n.problem.C, n.evaluations)
     worst = {
         "scenario": scenario,
         "steps": len(tr.t),
         "plain_max": 0.0,
         "amplified": [],
         "errs": [],
+        "generated_plain_max": 0.0,
     }
     for k in range(len(tr.t)):
         U_prev = tr.U[k - 1] if k else np.zeros_like(tr.U[0])
         x0, xd = tr.x0[k], tr.xdot_d[k]
-        U_c, warm_c, Jw_c, Jf_c = c._kernel(x0, xd, U_prev, n.K)
+        U_h, xd_h, Jw_h, Jf_h, diverged = hand(x0, tr.target[k, 1:], U_prev)
+        U_g, warm_g, Jw_g, Jf_g = generated(x0, xd, U_prev, n.K)
         n._U = U_prev
         U_n, warm_n, Jw_n = n._descend(x0, xd)[:3]
         # the replay reproduces the recorded step exactly
         assert tr.status[k] in ("ok", "diverged")
         np.testing.assert_array_equal(U_n if tr.status[k] == "ok" else warm_n, tr.U[k])
-        np.testing.assert_array_equal(warm_c, warm_n)
-        assert Jw_c == pytest.approx(Jw_n, rel=COST_RTOL)
-        assert Jf_c == pytest.approx(n.smoothed_cost(x0, xd, U_c), rel=COST_RTOL)
-        err, A = check_plan(n, x0, xd, warm_n, U_c, U_n)
+        np.testing.assert_allclose(xd_h, xd, rtol=1e-15, atol=0)
+        np.testing.assert_array_equal(warm_g, warm_n)
+        for Jw, Jf, U_c in ((Jw_h, Jf_h, U_h if not diverged else None), (Jw_g, Jf_g, U_g)):
+            assert Jw == pytest.approx(Jw_n, rel=COST_RTOL)
+            if U_c is not None:
+                assert Jf == pytest.approx(n.smoothed_cost(x0, xd, U_c), rel=COST_RTOL)
+        err_g, A_g = check_plan(n, x0, xd, warm_n, U_g, U_n)
+        if A_g == 1.0:
+            worst["generated_plain_max"] = max(worst["generated_plain_max"], err_g)
+        if diverged != (tr.status[k] == "diverged"):
+            # rounding decided the divergence test: only where the iteration amplifies it
+            A = _amplification(n, x0, xd, warm_n)[1]
+            assert A > 1.0
+            worst["amplified"].append((k, math.nan, A))
+            continue
+        if diverged:  # the kernel returns the warm start: the same fallback as numpy's
+            np.testing.assert_array_equal(U_h, warm_n)
+            continue
+        err, A = check_plan(n, x0, xd, warm_n, U_h, U_n)
         worst["errs"].append(err)
         if A == 1.0:
             worst["plain_max"] = max(worst["plain_max"], err)
@@ -224,6 +328,7 @@ def test_replay_every_step_of_the_shipped_scenarios(scenario):
     """
     r = replay(scenario)
     assert r["plain_max"] <= PLAN_RTOL
+    assert r["generated_plain_max"] <= PLAN_RTOL
     # amplified steps must be rare, not a systematic disagreement
     assert len(r["amplified"]) <= 0.05 * r["steps"]
 
@@ -280,23 +385,23 @@ def test_closed_loop_agrees_as_long_as_numpy_agrees_with_itself(scenario, monkey
 def test_native_and_portable_builds_round_alike(robot, monkeypatch):
     """-march=native with -ffp-contract=off changes instructions, not results: bitwise equal."""
     from mpc_bench.codegen import toolchain
-    from mpc_bench.codegen.pmp_step import PMPStepKernel
 
     if toolchain.NATIVE_FLAGS[0] not in toolchain.require_compiler().flags:
         pytest.skip("the compiler does not tune for this CPU")
     ctrl = build_controller("pmp", resolve({"backend": "c"}), robot)
-    native = ctrl._kernel
+    native = ctrl._hand
     toolchain._probe.cache_clear()
     monkeypatch.setattr(toolchain, "NATIVE_FLAGS", ())
     try:
-        portable = PMPStepKernel(ctrl.cfg, ctrl.problem.C, ctrl.iterations)
+        portable = _hand(ctrl)
     finally:
         toolchain._probe.cache_clear()
     assert portable.library.key != native.library.key
     rng = np.random.default_rng(3)
     for _ in range(500):
         x0 = np.r_[rng.uniform(-3, 3), rng.uniform(-1.5, 1.5), rng.normal(size=2)]
-        xd, U = rng.normal(size=2), 3 * rng.normal(size=(16, 2))
-        a, b = native(x0, xd, U, 0.065), portable(x0, xd, U, 0.065)
+        target, U = (rng.uniform(-3.5, 3.5), rng.uniform(-1.6, 1.6)), 3 * rng.normal(size=(16, 2))
+        a, b = native(x0, target, U), portable(x0, target, U)
         np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_array_equal(a[1], b[1])
         assert a[2:] == b[2:]

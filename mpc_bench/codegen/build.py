@@ -84,6 +84,16 @@ def build_library(
     return Library(path, entry_points, handle, compiled, key)
 
 
+def build_c_library(
+    source: str, entry_points: dict[str, tuple[list[Shape], list[Shape]]]
+) -> Library:
+    """Compiled and loaded hand-written C ``source`` (no CasADi Functions), from the cache when
+    it is valid, exactly as :func:`build_library`; ``entry_points`` as its
+    ``extra_entry_points``."""
+    path, handle, compiled, key = build_source(source)
+    return Library(path, dict(entry_points), handle, compiled, key)
+
+
 def build_source(source: str) -> tuple[Path, ctypes.CDLL, bool, str]:
     """(library path, loaded handle, whether it was compiled now, cache key) of a C source."""
     tc = toolchain.require_compiler()

@@ -110,16 +110,21 @@ class Controller(ABC):
         x0 = np.asarray(x0, dtype=float)
         c = time.thread_time_ns()
         t = time.perf_counter_ns()
-        xdot_d = desired_velocity(x0, target, self.cfg)
-        res = self._solve(x0, target, xdot_d)
+        res = self._step(x0, target)
         wall = time.perf_counter_ns() - t
         cpu = time.thread_time_ns() - c
         res.wall_time_s, res.cpu_time_s = wall * 1e-9, cpu * 1e-9
         if res.U is not None:
             if res.cost_pending:
-                res.cost, res.cost_pending = self.smoothed_cost(x0, xdot_d, res.U), False
+                res.cost, res.cost_pending = self.smoothed_cost(x0, res.xdot_d, res.U), False
             res.predict = partial(self.problem.predict, x0, res.U)
         return res
+
+    def _step(self, x0: np.ndarray, target) -> StepResult:
+        """The timed work of :meth:`step`: ẋ_d (eq. 18-22), then :meth:`_solve`.  A controller
+        that computes ẋ_d inside its own compiled step (``pmp`` with ``backend=c``) overrides
+        this and fills :attr:`StepResult.xdot_d` itself."""
+        return self._solve(x0, target, desired_velocity(x0, target, self.cfg))
 
     def smoothed_cost(self, x0, xdot_d, U) -> float:
         return self.eval_problem.cost(x0, xdot_d, U, "smoothed")
