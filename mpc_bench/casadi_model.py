@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 import shutil
 import tempfile
+import time
 from collections.abc import Iterator
 from contextlib import chdir, contextmanager
 from dataclasses import dataclass
@@ -384,3 +385,54 @@ def build_fatrop_nlp(
     }
     solver = ca.nlpsol("fatrop_stage", "fatrop", prob, opts)
     return StageNLP(solver, cfg.N, int(prob["x"].numel()), int(prob["g"].numel()))
+
+
+# ----------------------------------------------------------------------------- calling a solver
+class SolverCall:
+    """An ``nlpsol`` Function called on numpy buffers allocated once (``Function.buffer``).
+
+    A call with keyword arguments converts every input into a CasADi ``DM`` and every output
+    back into one, about 0.15-0.25 ms per solve of these NLPs (docs/solvers.md); a
+    ``FunctionBuffer`` reads and writes the numpy arrays below in place.  Write the inputs
+    (:attr:`x0`, :attr:`p`, :attr:`lam_x0`, :attr:`lam_g0`; the bounds are fixed: free
+    decision variables, equality constraints) and call; the outputs (:attr:`x`, :attr:`lam_x`,
+    :attr:`lam_g`, …) are overwritten by the next call, so copy what must outlive it.
+
+    ``stats()`` is the solver's statistics dict of the last call.  Its timing entries are not
+    reset per call on a buffer (CasADi accumulates them), so the time of a solve is taken here,
+    as the wall time of the call itself (:attr:`wall_time_s`).  Not thread-safe.
+    """
+
+    def __init__(self, solver: ca.Function):
+        self.solver = solver
+        n = {name: solver.sparsity_in(i).nnz() for i, name in enumerate(solver.name_in())}
+        self.x0 = np.zeros(n["x0"])
+        self.p = np.zeros(n["p"])
+        self.lbx = np.full(n["lbx"], -np.inf)
+        self.ubx = np.full(n["ubx"], np.inf)
+        self.lbg = np.zeros(n["lbg"])
+        self.ubg = np.zeros(n["ubg"])
+        self.lam_x0 = np.zeros(n["lam_x0"])
+        self.lam_g0 = np.zeros(n["lam_g0"])
+        self.outputs = {
+            name: np.zeros(solver.sparsity_out(i).nnz()) for i, name in enumerate(solver.name_out())
+        }
+        self.x, self.lam_x, self.lam_g = (self.outputs[k] for k in ("x", "lam_x", "lam_g"))
+        self._buffer, self._eval = solver.buffer()
+        # the buffer keeps raw pointers: the arrays above live as long as this object
+        # (CasADi's stub names a size argument that the binding takes from the memoryview)
+        for i, name in enumerate(solver.name_in()):
+            self._buffer.set_arg(i, memoryview(getattr(self, name)))  # type: ignore[call-arg]
+        for i, name in enumerate(solver.name_out()):
+            view = memoryview(self.outputs[name])  # type: ignore[arg-type]
+            self._buffer.set_res(i, view)  # type: ignore[call-arg]
+        self.wall_time_s = math.nan
+
+    def __call__(self) -> None:
+        """Solve from the current inputs (raises what the solver raises)."""
+        t = time.perf_counter_ns()
+        self._eval()
+        self.wall_time_s = (time.perf_counter_ns() - t) * 1e-9
+
+    def stats(self) -> dict[str, Any]:
+        return self._buffer.stats()

@@ -198,14 +198,37 @@ def desired_velocity(x0, target, cfg: ProblemConfig) -> np.ndarray:
     """Held desired ICM velocity ẋ_d, eq. (18)-(22), pointing *toward* the set point.
 
     The φ error is wrapped (the short way round) and set to zero when the target is a pure
-    rotation (|θ_d| within ``POLE_BAND`` of π/2), where φ is undefined.
+    rotation (|θ_d| within ``POLE_BAND`` of π/2), where φ is undefined.  The numbers of
+    :func:`set_point_error`, computed on Python floats: every controller's timed step starts
+    here, and the array version took tens of µs (tests/test_problem.py checks it bit for bit).
     """
-    e_phi, e_theta = (float(e) for e in set_point_error(x0[0], x0[1], target))
-    x_eq = np.array([cfg.kp * e_phi, cfg.kp * e_theta])
-    n = math.hypot(x_eq[0], x_eq[1])
+    phi_d, theta_d = float(target[0]), float(target[1])
+    e_theta = theta_d - float(x0[1])
+    if abs(theta_d) > 0.5 * math.pi - POLE_BAND:
+        e_phi = 0.0
+    else:
+        e_phi = _wrap_scalar(phi_d - float(x0[0]))
+    v_phi, v_theta = cfg.kp * e_phi, cfg.kp * e_theta
+    n = math.hypot(v_phi, v_theta)
     if n > cfg.x_max:
-        x_eq *= cfg.x_max / n
-    return x_eq
+        s = cfg.x_max / n
+        v_phi, v_theta = v_phi * s, v_theta * s
+    return np.array((v_phi, v_theta))
+
+
+_TWO_PI = 2.0 * math.pi
+
+
+def _wrap_scalar(a: float) -> float:
+    """:func:`mpc_bench.robot.wrap_angle` of one float, the same operations (non-finite: there)."""
+    if not math.isfinite(a):
+        return float(wrap_angle(a))
+    w = a + _TWO_PI * math.floor((math.pi - a) / _TWO_PI)
+    if w > math.pi:
+        w -= _TWO_PI
+    if w <= -math.pi:
+        w += _TWO_PI
+    return w
 
 
 def potential_of_s(s, cfg: ProblemConfig, kind: str = "smoothed", order: int = 0, xp=np):

@@ -108,7 +108,7 @@ def test_stage_ordered_layout_and_structure():
     assert float(Jv) == pytest.approx(PROBLEM.cost(x0, xd, U), rel=1e-13)
     assert np.abs(np.asarray(gv)).max() < 1e-12  # predicted states: no defect
     c.step(*_cases(1)[0])
-    st = c.nlp.solver.stats()
+    st = c._call.stats()
     assert st["N"] == CFG.N and st["nx"][1:] == [4] * CFG.N and st["nu"][1:-1] == [2] * (CFG.N - 1)
 
 
@@ -160,9 +160,13 @@ def test_fatrop_non_finite_solution_is_a_failed_step(monkeypatch):
     """fatrop reports success (0) on a NaN iterate: the controller must not believe it."""
     c = FatropController(SETTINGS, ROBOT)
     x0, target = _cases(1)[0]
-    monkeypatch.setattr(
-        c.nlp, "pack", lambda U, X: np.full(c.nlp.n_w, np.nan)
-    )  # a NaN start makes fatrop return NaN with status 0
+    solve = c._call._eval
+
+    def from_nan():  # a NaN start makes fatrop return NaN with status 0
+        c._call.x0[:] = np.nan
+        solve()
+
+    monkeypatch.setattr(c._call, "_eval", from_nan)
     res = c.step(x0, target)
     assert res.info["solver_status"] == "0"
     assert res.status == "failed" and np.isfinite(res.u).all()

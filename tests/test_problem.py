@@ -12,7 +12,7 @@ from hypothesis import settings as hsettings
 from hypothesis import strategies as st
 
 from mpc_bench.errors import ConfigError
-from mpc_bench.problem import Problem, ProblemConfig, desired_velocity, simulate
+from mpc_bench.problem import Problem, ProblemConfig, desired_velocity, set_point_error, simulate
 from mpc_bench.settings import problem_config, resolve
 
 
@@ -160,3 +160,31 @@ def test_settings_build_problem_config():
     cfg = problem_config(resolve({"N": 8, "K": 0.1}))
     assert cfg.N == 8
     assert cfg.Q.shape == (4, 4) and cfg.Q[0, 0] == cfg.kp * cfg.q33
+
+
+def _desired_velocity_arrays(x0, target, cfg):
+    """eq. 18-22 on arrays, from set_point_error (the form desired_velocity had before its
+    scalar fast path)."""
+    e_phi, e_theta = (float(e) for e in set_point_error(x0[0], x0[1], target))
+    x_eq = np.array([cfg.kp * e_phi, cfg.kp * e_theta])
+    n = math.hypot(x_eq[0], x_eq[1])
+    if n > cfg.x_max:
+        x_eq *= cfg.x_max / n
+    return x_eq
+
+
+def test_desired_velocity_is_the_array_form_bit_for_bit():
+    cfg = ProblemConfig()
+    rng = np.random.default_rng(11)
+    cases = [((math.pi, 0.0), (-math.pi, 0.0)), ((-math.pi, 0.2), (math.pi, 0.1)),
+             ((0.0, 0.0), (3 * math.pi, 0.0)), ((1e17, 0.0), (0.0, 0.0)),
+             ((np.nan, 0.0), (0.0, 0.0)), ((np.inf, 0.0), (0.0, 0.0)),
+             ((0.1, 0.0), (0.3, np.nan))]  # fmt: skip
+    cases += [((rng.uniform(-10, 10), rng.uniform(-1.6, 1.6)),
+               (rng.uniform(-10, 10), rng.choice([rng.uniform(-1.6, 1.6), 1.54, -1.53])))
+              for _ in range(2000)]  # fmt: skip
+    for (phi, theta), target in cases:
+        x0 = np.array([phi, theta, 0.0, 0.0])
+        np.testing.assert_array_equal(
+            desired_velocity(x0, target, cfg), _desired_velocity_arrays(x0, target, cfg)
+        )

@@ -14,8 +14,9 @@ by :func:`mpc_bench.casadi_model.map_fatrop_status`.  fatrop reports success on 
 iterate (measured: a NaN start came back as status 0 with NaN), so a non-finite solution is a
 failed step whatever the code says.  On a failed step (or an exception inside CasADi) the step
 returns the shifted previous plan, which also becomes the next warm start, as ``ipopt`` does.
-``solver_time_s`` is CasADi's ``t_wall_total`` of the call (fatrop's own ``time_total`` is in
-``info``).
+The solver is called on numpy buffers allocated once, as ``ipopt``'s
+(:class:`mpc_bench.casadi_model.SolverCall`); ``solver_time_s`` is the wall time of that call,
+fatrop's own ``time_total`` is in ``info``.
 
 fatrop can stop, reporting success, at a stationary point that is not the best minimum of this
 non-convex cost: the gap computation counts such steps as ``false_successes``
@@ -29,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from ..casadi_model import N_PARAM, build_fatrop_nlp, map_fatrop_status
+from ..casadi_model import SolverCall, build_fatrop_nlp, map_fatrop_status
 from ..errors import ConfigError
 from .base import Controller, StepResult, shift_plan
 from .ipopt_ import MAX_ITER, TOL_PROFILES, warm_states
@@ -58,8 +59,10 @@ class FatropController(Controller):
             self.cfg, self.eval_problem.C, self.tol, max_iter=MAX_ITER, options=self._extra_options
         )
         self._solver = self.nlp.solver
-        self._zeros_g = np.zeros(self.nlp.n_g)
-        self._p = np.empty(N_PARAM)
+        # the solver called on buffers allocated once (no DM conversions per step)
+        self._call = SolverCall(self._solver)
+        #: the call's initial guess w as rows (u_k, x_{k+1}) (StageNLP's layout)
+        self._w0_rows = self._call.x0.reshape(self.cfg.N, 6)
 
     def _reset(self) -> None:
         self._U = np.zeros((self.cfg.N, 2))
@@ -67,33 +70,34 @@ class FatropController(Controller):
         self._X: np.ndarray | None = None
 
     def _solve(self, x0, target, xdot_d) -> StepResult:
-        nlp = self.nlp
+        nlp, call = self.nlp, self._call
         U_warm = shift_plan(self._U)
         X_warm = warm_states(self.eval_problem, self._X, x0, U_warm)
-        self._p[:4] = x0
-        self._p[4:] = xdot_d
+        # the stage-ordered warm start (StageNLP.pack) written into the call's input buffer
+        self._w0_rows[:, :2] = U_warm
+        self._w0_rows[:, 2:] = X_warm
+        call.p[:4] = x0
+        call.p[4:] = xdot_d
         raw: Any = "unknown"
-        iters, t_solver, t_fatrop, sol = 0, math.nan, math.nan, None
-        if not (np.isfinite(x0).all() and np.isfinite(xdot_d).all()):
+        iters, t_solver, t_fatrop, solved = 0, math.nan, math.nan, False
+        if not np.isfinite(call.p).all():  # p = (x0, xdot_d)
             raw = "not solved: non-finite x0 or xdot_d"
         else:
             try:
-                sol = self._solver(
-                    x0=nlp.pack(U_warm, X_warm), p=self._p, lbg=self._zeros_g, ubg=self._zeros_g
-                )
-                stats = self._solver.stats()
+                call()
+                stats = call.stats()
                 raw = stats.get("return_status", "unknown")
                 iters = int(stats.get("iter_count", 0))
-                t_solver = float(stats.get("t_wall_total", math.nan))
+                t_solver, solved = call.wall_time_s, True
                 t_fatrop = float(stats.get("fatrop", {}).get("time_total", math.nan))
             except Exception as exc:  # a solver failure is a recorded step
                 raw = f"exception: {type(exc).__name__}: {exc}"
         status = map_fatrop_status(raw)
         U = X = None
-        if sol is not None and status != "failed":
-            w = np.asarray(sol["x"], dtype=float).ravel()
+        if solved and status != "failed":
+            w = call.x
             if np.isfinite(w).all():
-                U, X = nlp.unpack(w)
+                U, X = nlp.unpack(w)  # copies: the buffer is overwritten by the next step
             else:
                 status = "failed"
         info = {"solver_status": str(raw), "tol": self.tol_profile, "fatrop_time_s": t_fatrop}

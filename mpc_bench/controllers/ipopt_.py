@@ -11,8 +11,11 @@ warm-started from the previous solution shifted by one stage, primal *and* dual 
 
 IPOPT's ``return_status`` is mapped by :func:`map_status`; on a failed step (or an exception
 inside CasADi, or a non-finite iterate) the step returns the shifted previous plan, which also
-becomes the next warm start, with its duals cleared.  ``solver_time_s`` is IPOPT's own
-``t_wall_total``; the wall time of the whole call is taken by :meth:`Controller.step`.
+becomes the next warm start, with its duals cleared.  The solver is called on numpy buffers
+allocated once (:class:`mpc_bench.casadi_model.SolverCall`), not with keyword arguments: that
+saves the conversion of every input and output to a CasADi ``DM`` (docs/solvers.md).
+``solver_time_s`` is the wall time of that call (CasADi's own ``t_wall_total`` is not kept
+per call on a buffer); the wall time of the whole step is taken by :meth:`Controller.step`.
 
 ``ipopt-jit`` (:class:`IpoptJitController`) is the same controller with the NLP's functions
 JIT-compiled to C when it is built; it is unavailable without a C compiler.
@@ -26,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from ..casadi_model import N_PARAM, build_ipopt_nlp, jit_compiler, jit_options, map_status
+from ..casadi_model import SolverCall, build_ipopt_nlp, jit_compiler, jit_options, map_status
 from ..errors import ConfigError, SolverNotFound
 from .base import Controller, StepResult, shift_plan
 
@@ -87,8 +90,8 @@ class IpoptController(Controller):
         """Take ``nlp`` as this controller's solver (the settings already read)."""
         self.nlp = nlp
         self._solver = self.nlp.solver
-        self._zeros_g = np.zeros(self.nlp.n_g)
-        self._p = np.empty(N_PARAM)
+        # the solver called on buffers allocated once (no DM conversions per step)
+        self._call = SolverCall(self._solver)
 
     def _reset(self) -> None:
         N = self.cfg.N
@@ -102,37 +105,33 @@ class IpoptController(Controller):
         return warm_states(self.eval_problem, self._X, x0, U_warm)
 
     def _solve(self, x0, target, xdot_d) -> StepResult:
-        nlp = self.nlp
+        nlp, call = self.nlp, self._call
         U_warm = shift_plan(self._U)
         X_warm = self._warm_states(x0, U_warm) if nlp.shooting == "multiple" else None
-        self._p[:4] = x0
-        self._p[4:] = xdot_d
-        args = {
-            "x0": nlp.pack(U_warm, X_warm),
-            "p": self._p,
-            "lam_x0": nlp.shift_lam_x(self._lam_x),
-        }
+        call.x0[:] = nlp.pack(U_warm, X_warm)
+        call.p[:4] = x0
+        call.p[4:] = xdot_d
+        call.lam_x0[:] = nlp.shift_lam_x(self._lam_x)
         if nlp.n_g:
-            args.update(lbg=self._zeros_g, ubg=self._zeros_g, lam_g0=nlp.shift_lam_g(self._lam_g))
-        raw, iters, t_solver, sol = "unknown", 0, math.nan, None
-        if not (np.isfinite(x0).all() and np.isfinite(xdot_d).all()):
+            call.lam_g0[:] = nlp.shift_lam_g(self._lam_g)
+        raw, iters, t_solver, solved = "unknown", 0, math.nan, False
+        if not np.isfinite(call.p).all():  # p = (x0, xdot_d)
             raw = "not solved: non-finite x0 or xdot_d"  # IPOPT would only fail on it
         else:
             try:
-                sol = self._solver(**args)
-                stats = self._solver.stats()
+                call()
+                stats = call.stats()
                 raw = str(stats.get("return_status", "unknown"))
                 iters = int(stats.get("iter_count", 0))
-                t_solver = float(stats.get("t_wall_total", math.nan))
+                t_solver, solved = call.wall_time_s, True
             except Exception as exc:  # a solver failure is a recorded step
                 raw = f"exception: {type(exc).__name__}: {exc}"
         status = map_status(raw)
         U = X = None
-        if sol is not None and status != "failed":
-            w = np.asarray(sol["x"], dtype=float).ravel()
+        if solved and status != "failed":
+            # copies: the call's buffers are overwritten by the next step
+            w, lam_x, lam_g = call.x.copy(), call.lam_x.copy(), call.lam_g.copy()
             U, X = nlp.unpack(w)
-            lam_x = np.asarray(sol["lam_x"], dtype=float).ravel()
-            lam_g = np.asarray(sol["lam_g"], dtype=float).ravel()
             if not (np.isfinite(w).all() and np.isfinite(lam_x).all() and np.isfinite(lam_g).all()):
                 status, U = "failed", None
         info = {"solver_status": raw, "shooting": nlp.shooting, "tol": self.tol_profile}

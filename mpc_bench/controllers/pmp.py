@@ -105,9 +105,7 @@ class PMPController(Controller):
             # as _solve: the warm start is the plan; its smoothed cost after the clocks stop
             info = {"diverged_cost": cost, **self._work}
             return self.plan_result(x0, xdot_d, U, "diverged", n, info=info)
-        return StepResult(
-            np.array((u0, u1)), "ok", n, cost, xdot_d, U, info=dict(self._work)
-        )
+        return StepResult(np.array((u0, u1)), "ok", n, cost, xdot_d, U, info=dict(self._work))
 
     def _solve(self, x0, target, xdot_d) -> StepResult:
         if self._kernel is not None:
