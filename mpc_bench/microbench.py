@@ -59,9 +59,14 @@ def pmp_iteration_times(N: int = 16, n_inner: int = 500, n_outer: int = 21) -> d
 def compiled_pmp_step_times(
     N: int = 16, iterations: int = 10, n_inner: int = 2000, n_outer: int = 15
 ) -> dict[str, float]:
-    """The compiled pmp step (:func:`mpc_bench.codegen.timing.time_kernel`) and the wall time of
+    """The compiled pmp steps (:func:`mpc_bench.codegen.timing.time_kernel`) and the wall time of
     one ``pmp`` controller step per backend, all in µs, on the state of :func:`pmp_iteration_times`.
-    """
+
+    Keys without a prefix are the hand-written step the controller runs
+    (:mod:`mpc_bench.codegen.pmp_hand`: ẋ_d, shift, descent, divergence test); ``generated_*``
+    the CasADi-generated step of :mod:`mpc_bench.codegen.pmp_step` (its cross-check, without
+    ẋ_d and the divergence test)."""
+    from .codegen.pmp_hand import PMPHandKernel
     from .codegen.pmp_step import PMPStepKernel
     from .codegen.timing import time_kernel
     from .controllers import build_controller
@@ -73,9 +78,15 @@ def compiled_pmp_step_times(
     target = (1.5, 0.9)
     xd = desired_velocity(x0, target, cfg)
     U = np.random.default_rng(0).normal(size=(N, 2))
-    step = PMPStepKernel(cfg, robot.singular_points(), iterations)
-    step(x0, xd, U, 0.065)  # the kernel's buffers now hold this state; U_prev stays fixed
-    out = time_kernel(step.kernel, n_inner, n_outer, step=lambda: step(x0, xd, U, 0.065))
+    hand = PMPHandKernel(
+        cfg, robot.singular_points(), K=0.065, iterations=iterations, diverge_factor=1000.0
+    )
+    hand(x0, target, U)  # the kernel's buffers now hold this state; U_prev stays fixed
+    out = time_kernel(hand.kernel, n_inner, n_outer, step=lambda: hand(x0, target, U))
+    generated = PMPStepKernel(cfg, robot.singular_points(), iterations)
+    generated(x0, xd, U, 0.065)
+    gen = time_kernel(generated.kernel, n_inner, n_outer, step=lambda: generated(x0, xd, U, 0.065))
+    out.update({f"generated_{k}": v for k, v in gen.items()})
     for backend in ("numpy", "c"):
         settings = resolve({"N": N, "iterations": iterations, "backend": backend})
         ctrl = build_controller("pmp", settings, robot)
@@ -153,11 +164,15 @@ def sx_flops(f) -> int:
     return sum(1 for k in range(f.n_instructions()) if f.instruction_id(k) not in skip)
 
 
-def flops_per_iteration(controller: str, cfg: ProblemConfig, C) -> int:
-    """Floating-point operations of one iteration of ``controller`` (both backends compute the
-    same arithmetic, so one count serves both; counted on the CasADi expressions of
-    :mod:`mpc_bench.casadi_model`):
+def flops_per_iteration(controller: str, cfg: ProblemConfig, C, backend: str = "numpy") -> int:
+    """Floating-point operations of one iteration of ``controller``, counted on the CasADi
+    expressions of :mod:`mpc_bench.casadi_model` (numpy and the generated C compute that
+    arithmetic), except for the hand-written fixed ``pmp`` step of ``backend=c``:
 
+    - ``pmp``, ``backend=c``, ``step=fixed``: the hand count of
+      :func:`mpc_bench.codegen.pmp_hand.flops_per_iteration` (the condensed gradient in O(N)
+      per axis, every potential term counted as evaluated: the kernel skips the stages outside
+      every support, so on most states it does less);
     - ``pmp``: one J and ∇J evaluation (SX ops, :func:`sx_flops`) and the step U ← U − K∇J
       (2 flops per entry of U);
     - ``sqp`` / ``sqp-rti``: J and ∇J, the N stage potential Hessians, the Cholesky
@@ -169,6 +184,10 @@ def flops_per_iteration(controller: str, cfg: ProblemConfig, C) -> int:
     from .casadi_model import cost_expr, potential_expr
 
     N = cfg.N
+    if controller == "pmp" and backend == "c":
+        from .codegen.pmp_hand import flops_per_iteration as hand_flops
+
+        return hand_flops(N, len(C), cfg.potential)
     x0, xd, U = ca.SX.sym("x0", 4), ca.SX.sym("xdot_d", 2), ca.SX.sym("U", N, 2)
     kind = cfg.potential if controller == "pmp" else "smoothed"
     J = cost_expr(cfg, C, x0, xd, U, kind)
@@ -269,7 +288,10 @@ def open_loop_bench(
                         its.append(res.iterations)
                         per_it.append(res.wall_time_s * 1e6 / max(1, res.iterations))
             assert ctrl is not None
-            flops = flops_per_iteration(name, ctrl.cfg, ctrl.problem.C)
+            fixed = str(ctrl.settings.get("step", "fixed")) == "fixed"
+            flops = flops_per_iteration(
+                name, ctrl.cfg, ctrl.problem.C, backend if fixed else "numpy"
+            )
             per_it_us = float(np.median(per_it))
             gf = flops / per_it_us / 1e3
             rows.append(

@@ -51,3 +51,23 @@ def test_quick_json(capsys):
     rows = {(r["controller"], r["backend"]) for r in data["rows"]}
     assert ("pmp", "numpy") in rows and data["states"] > 0
     assert all(r["flops_per_iteration"] > 0 and r["calls"] > 0 for r in data["rows"])
+
+
+def test_flops_of_the_hand_kernel_are_its_own_count():
+    """pmp with backend=c (fixed step) runs the hand kernel: its hand count, O(N) per axis."""
+    from mpc_bench.codegen import pmp_hand
+
+    C = cob3().singular_points()
+    cfg = ProblemConfig()
+    hand = flops_per_iteration("pmp", cfg, C, "c")
+    assert hand == pmp_hand.flops_per_iteration(cfg.N, len(C), "smoothed")
+    assert hand == cfg.N * (
+        len(C) * pmp_hand.SMOOTHED_TERM_FLOPS
+        + 2 * (len(C) - 1)
+        + pmp_hand.STAGE_FLOPS
+        + 2 * pmp_hand.STAGE_AXIS_FLOPS
+    )
+    double = flops_per_iteration("pmp", ProblemConfig(N=2 * cfg.N), C, "c")
+    assert double == 2 * hand  # linear in N: no N × N products
+    assert flops_per_iteration("pmp", cfg.replace(potential="original"), C, "c") < hand
+    assert flops_per_iteration("sqp", cfg, C, "c") == flops_per_iteration("sqp", cfg, C)

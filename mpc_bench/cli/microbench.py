@@ -85,9 +85,11 @@ def _kernels(N: int, compiled: bool) -> None:
         return
     c = compiled_pmp_step_times(N)
     print(f"compiled pmp step (backend=c), N = {c['N']}, {c['iterations']} iterations:")
-    print(f"  inside C (loop in C)            {c['c_us']:8.1f} µs  (min {c['c_min_us']:.1f})")
-    print(f"  kernel call from Python         {c['python_call_us']:8.1f} µs")
-    print(f"  controller kernel call (copies) {c['step_call_us']:8.1f} µs")
+    print(f"  hand kernel, inside C           {c['c_us']:8.1f} µs  (min {c['c_min_us']:.1f})")
+    print(f"  hand kernel call from Python    {c['python_call_us']:8.1f} µs")
+    print(f"  generated kernel, inside C      {c['generated_c_us']:8.1f} µs  "
+          f"(min {c['generated_c_min_us']:.1f})")  # fmt: skip
+    print(f"  generated kernel from Python    {c['generated_python_call_us']:8.1f} µs")
     print(f"  empty ctypes call               {c['ctypes_noop_us']:8.1f} µs")
     print(f"  whole controller step, c        {c['controller_step_c_us']:8.1f} µs")
     print(f"  whole controller step, numpy    {c['controller_step_numpy_us']:8.1f} µs")

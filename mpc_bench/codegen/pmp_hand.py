@@ -73,16 +73,21 @@ PARAMS = (
 #: entries of ``out``
 OUT = ("u_phi", "u_theta", "xdot_d_phi", "xdot_d_theta", "J_warm", "J_final", "diverged")
 
-#: flops of one potential term (one stage × one singular point) in the gradient of the smoothed
-#: potential: Δφ 1, wrap 5 (−, ×, ceil, ×, −), ×1/a 1, Δθ 2, r² 3, +ε² 1, sqrt 1, 1/ρ 1,
-#: w 1 (the clip is a comparison, not counted), 1/(w+δ) 2, c 10, c·Δφ and c·Δθ 2
-SMOOTHED_TERM_FLOPS = 31
-#: the same for the original potential: 1/r 2, c 5 (−2μ·w·r⁻³) instead of 1/ρ, 1/(w+δ), c
-ORIGINAL_TERM_FLOPS = 26
-#: per stage and axis besides the terms: the tree sum of the 2M terms (2M − 1 per axis, added
-#: in flops_per_iteration), ×1/a or ×1/b 1, the forward pass 6 (P, V of eq. 9), the tracking
-#: gradient q(V − v_d) 2, the costate recursion 5, ∂J/∂u 5, the step U − K∇J 2
-STAGE_AXIS_FLOPS = 21
+#: flops of one potential term (one stage × one singular point) in one gradient evaluation on
+#: the smoothed potential, counted on the C below: the offset 12 (Δφ 1, wrap 5: −π, ×1/2π,
+#: ceil, ×2π, −; ×1/a 1, Δθ 1, r² 3, the support test's +ε² 1; comparisons and clips are not
+#: counted), the term 22 (+ε² 1, sqrt 1, m 2, ρm 1, 1/(ρm) 1, 1/ρ 1, w 1, 1/(w+δ) 2, c 10,
+#: c·Δφ and c·Δθ 2)
+SMOOTHED_TERM_FLOPS = 34
+#: the same on the original potential: the offset 12, the term 9 (sqrt 1, 1/r 1, w 1, c 4,
+#: c·Δφ and c·Δθ 2)
+ORIGINAL_TERM_FLOPS = 21
+#: per stage besides its terms: θ/b 1, the two scalings ×1/a, ×1/b 2 (and the tree sums of the
+#: 2M terms, 2(2M − 1), added in flops_per_iteration)
+STAGE_FLOPS = 3
+#: per stage and axis: the forward pass of eq. (9) 5, the tracking gradient q(v − v_d) 2, the
+#: costate recursion 4, ∂J/∂u 4, the step U − K∇J 2
+STAGE_AXIS_FLOPS = 17
 
 _C_TEMPLATE = r"""
 /* mpc_bench.codegen.pmp_hand: the fixed-step pmp control step, see the module docstring */
@@ -417,10 +422,12 @@ def c_source(N: int, n_points: int) -> str:
 
 
 def flops_per_iteration(N: int, n_points: int, potential: str = "smoothed") -> int:
-    """Flops of one iteration of the hand kernel (module constants; the potentials' value, the
-    warm start's cost and the final smoothed cost, once per step, are not in it)."""
+    """Flops of one iteration of the hand kernel, every term evaluated (module constants; the
+    potentials' values, the warm start's cost and the final smoothed cost, once per step, are
+    not in it).  The kernel skips the stages outside every support, so on most states it does
+    fewer: this is the work of the paper's algorithm, not a count of executed instructions."""
     term = ORIGINAL_TERM_FLOPS if potential == "original" else SMOOTHED_TERM_FLOPS
-    return N * (n_points * term + 2 * (n_points - 1) + 2 * STAGE_AXIS_FLOPS)
+    return N * (n_points * term + 2 * (n_points - 1) + STAGE_FLOPS + 2 * STAGE_AXIS_FLOPS)
 
 
 class PMPHandKernel:

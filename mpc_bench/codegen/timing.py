@@ -4,8 +4,9 @@ Method (indicative numbers on a loaded machine; medians of ``repeats`` blocks of
 
 - ``python_call_us``: wall time of :meth:`Kernel.call` from Python (the ctypes call on
   preallocated buffers), timed with ``perf_counter_ns`` around a block of calls;
-- ``step_call_us``: the same for :class:`~.pmp_step.PMPStepKernel` — what the ``pmp``
-  controller pays per step for the kernel: input copies, the call, output copies;
+- ``step_call_us``: the same for a wrapper call of the kernel (the ``__call__`` of
+  :class:`~.pmp_hand.PMPHandKernel` or :class:`~.pmp_step.PMPStepKernel`): input copies, the
+  call, output copies;
 - ``ctypes_noop_us``: the same ctypes call of an empty C function with the kernel's signature:
   the fixed cost of crossing from Python into C;
 - ``c_us``: time per call inside C: a small C loop (compiled and cached like every kernel) calls
