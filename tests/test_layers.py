@@ -34,7 +34,7 @@ LOWER_LAYERS: list[tuple[str, ...]] = [
     ("codegen.toolchain", "codegen.cache", "codegen.kernel"),
     ("codegen.build",),
     ("codegen", "codegen.timing"),
-    ("codegen.pmp_step", "codegen.sqp_step"),
+    ("codegen.pmp_step", "codegen.pmp_hand", "codegen.sqp_step"),
     ("controllers.qp.base",),
     ("controllers.qp.osqp_", "controllers.qp.qpsolvers_"),
     ("controllers.qp",),

@@ -460,6 +460,8 @@ class PMPHandKernel:
         self.kernel = self.library.kernel(STEP_NAME)
         self.x0, self.target, self.U_prev, self.p = self.kernel.inputs
         self.U, self.out = self.kernel.outputs
+        #: the C entry point and its ctypes arguments, for a call without the Kernel's wrapper
+        self.c_function, self.c_args = self.kernel.c_function, self.kernel.c_args
         #: the output plan as (N, 2) rows u_k (a view of :attr:`U`)
         self.U_rows = self.U.reshape(N, 2)
         values = {

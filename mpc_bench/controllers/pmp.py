@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import SolverError
 from .base import Controller, StepResult, shift_plan
 from .step_rules import ProblemOracle, descend, make_rule
 
@@ -95,7 +96,8 @@ class PMPController(Controller):
         hk.x0[:] = x0
         hk.target[0] = target[0]
         hk.target[1] = target[1]
-        hk.kernel.call()
+        if hk.c_function(*hk.c_args):
+            raise SolverError("compiled kernel pmp_hand_step returned an error")
         U = hk.U_rows.copy()
         hk.U_prev[:] = hk.U
         u0, u1, xd0, xd1, _, cost, diverged = hk.out.tolist()
