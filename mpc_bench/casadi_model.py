@@ -388,6 +388,11 @@ def build_fatrop_nlp(
 
 
 # ----------------------------------------------------------------------------- calling a solver
+#: ``nlpsol`` options of a solver called through :class:`SolverCall` (merged into the builders'
+#: ``options``): an unsuccessful solve raises instead of returning quietly
+CALL_OPTIONS: dict[str, Any] = {"error_on_fail": True}
+
+
 class SolverCall:
     """An ``nlpsol`` Function called on numpy buffers allocated once (``Function.buffer``).
 
@@ -428,11 +433,25 @@ class SolverCall:
             self._buffer.set_res(i, view)  # type: ignore[call-arg]
         self.wall_time_s = math.nan
 
-    def __call__(self) -> None:
-        """Solve from the current inputs (raises what the solver raises)."""
+    def __call__(self) -> bool:
+        """Solve from the current inputs: True when the solver reports success.
+
+        The solver is built with ``error_on_fail`` (:data:`CALL_OPTIONS`): CasADi then raises
+        when the solver does not succeed, which is how a step learns its outcome without
+        converting ``stats()`` (measured 20-250 µs per step) inside its timed region.  Such a
+        raise returns False (the outputs hold the last iterate, ``stats()`` says why); any other
+        exception propagates.
+        """
         t = time.perf_counter_ns()
-        self._eval()
-        self.wall_time_s = (time.perf_counter_ns() - t) * 1e-9
+        try:
+            self._eval()
+            return True
+        except RuntimeError as exc:
+            if "error_on_fail" not in str(exc):  # CasADi's "nlpsol process failed" names it
+                raise
+            return False
+        finally:
+            self.wall_time_s = (time.perf_counter_ns() - t) * 1e-9
 
     def stats(self) -> dict[str, Any]:
         return self._buffer.stats()

@@ -43,6 +43,9 @@ class StepResult:
     cost_pending: bool = field(default=False, repr=False)
     #: predicts the plan's states when :attr:`X` is first read (set by Controller.step)
     predict: Callable[[], np.ndarray] | None = field(default=None, repr=False)
+    #: fills in what only the records need (an NLP solver's iteration count and status text),
+    #: run by Controller.step after its clocks stop
+    bookkeeping: Callable[[StepResult], None] | None = field(default=None, repr=False)
     _X: np.ndarray | None = field(default=None, repr=False)
 
     @property
@@ -104,8 +107,8 @@ class Controller(ABC):
         (``perf_counter_ns``) and by this thread's CPU time (``thread_time_ns``), so that a
         deadline miss can be told apart from a preemption (wall over the budget, CPU under
         it).  Bookkeeping for the metrics (the plan's smoothed cost, when the controller did
-        not need it) comes after the clocks stop; the predicted states only when read
-        (:attr:`StepResult.X`).
+        not need it; :attr:`StepResult.bookkeeping`) comes after the clocks stop; the
+        predicted states only when read (:attr:`StepResult.X`).
         """
         x0 = np.asarray(x0, dtype=float)
         c = time.thread_time_ns()
@@ -114,6 +117,9 @@ class Controller(ABC):
         wall = time.perf_counter_ns() - t
         cpu = time.thread_time_ns() - c
         res.wall_time_s, res.cpu_time_s = wall * 1e-9, cpu * 1e-9
+        if res.bookkeeping is not None:
+            res.bookkeeping(res)
+            res.bookkeeping = None
         if res.U is not None:
             if res.cost_pending:
                 res.cost, res.cost_pending = self.smoothed_cost(x0, res.xdot_d, res.U), False
@@ -140,6 +146,7 @@ class Controller(ABC):
         cost=None,
         solver_time_s: float = math.nan,
         info=None,
+        bookkeeping: Callable[[StepResult], None] | None = None,
     ) -> StepResult:
         """The StepResult of a plan U with u_0; pass ``cost`` (the smoothed cost of
         docs/problem.md) when the controller already has it, else :meth:`step` computes it, and
@@ -154,6 +161,7 @@ class Controller(ABC):
             solver_time_s=solver_time_s,
             info=info or {},
             cost_pending=cost is None,
+            bookkeeping=bookkeeping,
         )
 
     # ---------------------------------------------------------------- to implement

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from ..casadi_model import SolverCall, build_fatrop_nlp, map_fatrop_status
+from ..casadi_model import CALL_OPTIONS, SolverCall, build_fatrop_nlp, map_fatrop_status
 from ..errors import ConfigError
 from .base import Controller, StepResult, shift_plan
 from .ipopt_ import MAX_ITER, TOL_PROFILES, warm_states
@@ -55,8 +55,9 @@ class FatropController(Controller):
             raise ConfigError(f"setting tol = {profile!r} is not one of: {', '.join(TOL_PROFILES)}")
         self.tol_profile = profile
         self.tol = TOL_PROFILES[profile]
+        options = {**CALL_OPTIONS, **self._extra_options}
         self.nlp = build_fatrop_nlp(
-            self.cfg, self.eval_problem.C, self.tol, max_iter=MAX_ITER, options=self._extra_options
+            self.cfg, self.eval_problem.C, self.tol, max_iter=MAX_ITER, options=options
         )
         self._solver = self.nlp.solver
         # the solver called on buffers allocated once (no DM conversions per step)
@@ -79,17 +80,21 @@ class FatropController(Controller):
         call.p[:4] = x0
         call.p[4:] = xdot_d
         raw: Any = "unknown"
-        iters, t_solver, t_fatrop, solved = 0, math.nan, math.nan, False
+        iters, t_solver, t_fatrop, solved, book = 0, math.nan, math.nan, False, None
         if not np.isfinite(call.p).all():  # p = (x0, xdot_d)
             raw = "not solved: non-finite x0 or xdot_d"
         else:
             try:
-                call()
-                stats = call.stats()
-                raw = stats.get("return_status", "unknown")
-                iters = int(stats.get("iter_count", 0))
+                if call():
+                    # success is fatrop's 0; iterations and fatrop's own time are records,
+                    # read after the clocks stop
+                    raw, book = 0, self._read_stats
+                else:
+                    stats = call.stats()
+                    raw = stats.get("return_status", "unknown")
+                    iters = int(stats.get("iter_count", 0))
+                    t_fatrop = float(stats.get("fatrop", {}).get("time_total", math.nan))
                 t_solver, solved = call.wall_time_s, True
-                t_fatrop = float(stats.get("fatrop", {}).get("time_total", math.nan))
             except Exception as exc:  # a solver failure is a recorded step
                 raw = f"exception: {type(exc).__name__}: {exc}"
         status = map_fatrop_status(raw)
@@ -109,4 +114,13 @@ class FatropController(Controller):
         else:
             self._X = X
         self._U = U
-        return self.plan_result(x0, xdot_d, U, status, iters, solver_time_s=t_solver, info=info)
+        return self.plan_result(
+            x0, xdot_d, U, status, iters, solver_time_s=t_solver, info=info, bookkeeping=book
+        )
+
+    def _read_stats(self, res: StepResult) -> None:
+        """The records of a successful solve (StepResult.bookkeeping): iterations, fatrop's
+        own time."""
+        stats = self._call.stats()
+        res.iterations = int(stats.get("iter_count", 0))
+        res.info["fatrop_time_s"] = float(stats.get("fatrop", {}).get("time_total", math.nan))

@@ -29,7 +29,14 @@ from typing import Any
 
 import numpy as np
 
-from ..casadi_model import SolverCall, build_ipopt_nlp, jit_compiler, jit_options, map_status
+from ..casadi_model import (
+    CALL_OPTIONS,
+    SolverCall,
+    build_ipopt_nlp,
+    jit_compiler,
+    jit_options,
+    map_status,
+)
 from ..errors import ConfigError, SolverNotFound
 from .base import Controller, StepResult, shift_plan
 
@@ -82,7 +89,7 @@ class IpoptController(Controller):
                 self.tol,
                 max_iter=MAX_ITER,
                 warm_start=True,
-                options=self._extra_options,
+                options={**CALL_OPTIONS, **self._extra_options},
             )
         )
 
@@ -114,15 +121,20 @@ class IpoptController(Controller):
         call.lam_x0[:] = nlp.shift_lam_x(self._lam_x)
         if nlp.n_g:
             call.lam_g0[:] = nlp.shift_lam_g(self._lam_g)
-        raw, iters, t_solver, solved = "unknown", 0, math.nan, False
+        raw, iters, t_solver, solved, book = "unknown", 0, math.nan, False, None
         if not np.isfinite(call.p).all():  # p = (x0, xdot_d)
             raw = "not solved: non-finite x0 or xdot_d"  # IPOPT would only fail on it
         else:
             try:
-                call()
-                stats = call.stats()
-                raw = str(stats.get("return_status", "unknown"))
-                iters = int(stats.get("iter_count", 0))
+                if call():
+                    # success: Solve_Succeeded or Solved_To_Acceptable_Level, both "ok" (CasADi's
+                    # third, Feasible_Point_Found, needs as many constraints as variables); the
+                    # exact text and the iterations are records, read after the clocks stop
+                    raw, book = "Solve_Succeeded", self._read_stats
+                else:
+                    stats = call.stats()
+                    raw = str(stats.get("return_status", "unknown"))
+                    iters = int(stats.get("iter_count", 0))
                 t_solver, solved = call.wall_time_s, True
             except Exception as exc:  # a solver failure is a recorded step
                 raw = f"exception: {type(exc).__name__}: {exc}"
@@ -146,7 +158,15 @@ class IpoptController(Controller):
             self._X = X
             self._lam_x, self._lam_g = lam_x, lam_g
         self._U = U
-        return self.plan_result(x0, xdot_d, U, status, iters, solver_time_s=t_solver, info=info)
+        return self.plan_result(
+            x0, xdot_d, U, status, iters, solver_time_s=t_solver, info=info, bookkeeping=book
+        )
+
+    def _read_stats(self, res: StepResult) -> None:
+        """The records of a successful solve (StepResult.bookkeeping): iterations, status."""
+        stats = self._call.stats()
+        res.iterations = int(stats.get("iter_count", 0))
+        res.info["solver_status"] = str(stats.get("return_status", "unknown"))
 
 
 #: Compiler flags of ``ipopt-jit``.  -O1: on the project's loaded 2-core machine, 150 cold
