@@ -241,3 +241,19 @@ def test_jit_options_use_the_checked_compiler(monkeypatch):
         assert opts["jit"] and opts["compiler"] == "shell"
         assert opts["jit_options"]["compiler"] == opts["jit_options"]["linker"] == compiler
         assert opts["jit_options"]["flags"] == list(ipopt_mod.JIT_FLAGS)
+
+
+@pytest.mark.parametrize("cls", [FatropController, IpoptController])
+def test_records_of_a_successful_solve_are_filled_after_the_clocks(cls):
+    """A successful solve is known from the call itself (error_on_fail); the iteration count
+    and status text come from stats() in StepResult.bookkeeping, after the timed region."""
+    c = cls(SETTINGS, ROBOT)
+    seen = []
+    read = c._read_stats
+    c._read_stats = lambda res: (seen.append(math.isfinite(res.wall_time_s)), read(res))[1]
+    res = c.step(*_cases(1)[0])
+    assert res.status == "ok" and res.bookkeeping is None
+    assert seen == [True]  # called once, with the wall time already taken
+    stats = c._call.stats()
+    assert res.iterations == stats["iter_count"] > 0
+    assert res.info["solver_status"] == str(stats["return_status"])
