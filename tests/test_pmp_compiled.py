@@ -51,7 +51,7 @@ COST_RTOL = 1e-12
 
 def _set_warm_plan(ctrl, U) -> None:
     """Make ``U`` the plan the compiled controller shifts into its next warm start."""
-    ctrl._hand.U_prev[:] = np.ravel(U)
+    ctrl._hand.U[:] = np.ravel(U)
 
 
 def _hand(ctrl) -> PMPHandKernel:

@@ -41,6 +41,7 @@ Work per iteration (one gradient evaluation and the step; counted on the source 
 
 from __future__ import annotations
 
+import ctypes
 import math
 
 import numpy as np
@@ -433,8 +434,10 @@ def flops_per_iteration(N: int, n_points: int, potential: str = "smoothed") -> i
 class PMPHandKernel:
     """The compiled hand-written step of one ``pmp`` controller (module docstring).
 
-    ``x0``, ``target`` and ``U_prev`` are the input buffers the controller writes (U_prev flat,
-    row-major: u_0 then u_1 …); ``U`` and ``out`` the output buffers, overwritten every call.
+    ``x0``, ``target`` and ``U_prev`` are the input buffers (U_prev flat, row-major: u_0 then
+    u_1 …); ``U`` and ``out`` the output buffers, overwritten every call.  Called with
+    :attr:`step_args` (the controller) the kernel takes its warm start from ``U`` instead of
+    ``U_prev``: the plan of one step is the previous plan of the next.
     """
 
     def __init__(
@@ -462,6 +465,13 @@ class PMPHandKernel:
         self.U, self.out = self.kernel.outputs
         #: the C entry point and its ctypes arguments, for a call without the Kernel's wrapper
         self.c_function, self.c_args = self.kernel.c_function, self.kernel.c_args
+        # The controller's arguments: U_prev is the output plan U itself, so that a step leaves
+        # the next step's warm start in place (the kernel reads U_prev whole, into its warm
+        # start, before it writes U).  __call__ and the timing loops keep separate buffers.
+        arg, res, iw, w, mem = self.c_args
+        alias = (ctypes.c_void_p * len(arg))(*arg)
+        alias[2] = self.U.ctypes.data
+        self.step_args = (alias, res, iw, w, mem)
         #: the output plan as (N, 2) rows u_k (a view of :attr:`U`)
         self.U_rows = self.U.reshape(N, 2)
         values = {

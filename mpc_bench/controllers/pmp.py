@@ -82,13 +82,13 @@ class PMPController(Controller):
     def _reset(self) -> None:
         self._U = np.zeros((self.cfg.N, 2))
         if self._hand is not None:
-            self._hand.U_prev[:] = 0.0  # the hand kernel's warm start lives in its buffer
+            self._hand.U[:] = 0.0  # the hand kernel's warm start lives in its plan buffer
         self.rule.reset()
 
     def _step(self, x0, target) -> StepResult:
         """The compiled fixed step: one C call does ẋ_d, the step and the divergence test
         (:mod:`mpc_bench.codegen.pmp_hand`); here only the inputs are written, the plan copied
-        out (and kept, in the kernel's input buffer, as the next warm start) and the result
+        out (the kernel's plan buffer stays as the next warm start) and the result
         made.  Other rules and the numpy backend: :meth:`Controller._step`."""
         hk = self._hand
         if hk is None:
@@ -96,10 +96,9 @@ class PMPController(Controller):
         hk.x0[:] = x0
         hk.target[0] = target[0]
         hk.target[1] = target[1]
-        if hk.c_function(*hk.c_args):
+        if hk.c_function(*hk.step_args):  # the plan buffer is also the next warm start
             raise SolverError("compiled kernel pmp_hand_step returned an error")
         U = hk.U_rows.copy()
-        hk.U_prev[:] = hk.U
         u0, u1, xd0, xd1, _, cost, diverged = hk.out.tolist()
         xdot_d = np.array((xd0, xd1))
         n = self.evaluations
