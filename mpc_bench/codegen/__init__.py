@@ -4,17 +4,27 @@
 - :mod:`.cache`: the private per-user cache and what makes an entry valid;
 - :mod:`.build`: generate, hash, compile or reuse, load (:func:`build_library`);
 - :mod:`.kernel`: one entry point on preallocated buffers (:class:`Kernel`);
-- :mod:`.pmp_step`: the whole ``pmp`` control step as one kernel (eq. 23-24);
+- :mod:`.pmp_hand`: the whole fixed-step ``pmp`` control step as one hand-written C kernel
+  (ẋ_d, shift, the condensed descent of eq. 16-17, 23-24, the divergence test);
+- :mod:`.pmp_step`: the same descent as one CasADi-generated kernel (the cross-check);
 - :mod:`.sqp_step`: the whole ``sqp`` / ``sqp-rti`` step as one kernel (generated cost
   pieces and a hand-written C driver: PSD Hessian, Cholesky, Armijo line search);
 - :mod:`.timing`: how long a kernel call takes from Python and inside C.
 
 A controller builds its library once (in ``_build``), takes a :class:`Kernel` from it and, every
-control step, writes its inputs into the kernel's buffers and calls it.
+control step, writes its inputs into the kernel's buffers and calls it.  :func:`build_c_library`
+does the same for hand-written C without CasADi Functions.
 """
 
-from .build import Library, build_library
+from .build import Library, build_c_library, build_library
 from .kernel import Kernel
 from .toolchain import compiler_status, require_compiler
 
-__all__ = ["Kernel", "Library", "build_library", "compiler_status", "require_compiler"]
+__all__ = [
+    "Kernel",
+    "Library",
+    "build_c_library",
+    "build_library",
+    "compiler_status",
+    "require_compiler",
+]
