@@ -108,7 +108,7 @@ def test_stage_ordered_layout_and_structure():
     assert float(Jv) == pytest.approx(PROBLEM.cost(x0, xd, U), rel=1e-13)
     assert np.abs(np.asarray(gv)).max() < 1e-12  # predicted states: no defect
     c.step(*_cases(1)[0])
-    st = c.nlp.solver.stats()
+    st = c._call.stats()
     assert st["N"] == CFG.N and st["nx"][1:] == [4] * CFG.N and st["nu"][1:-1] == [2] * (CFG.N - 1)
 
 
@@ -160,9 +160,13 @@ def test_fatrop_non_finite_solution_is_a_failed_step(monkeypatch):
     """fatrop reports success (0) on a NaN iterate: the controller must not believe it."""
     c = FatropController(SETTINGS, ROBOT)
     x0, target = _cases(1)[0]
-    monkeypatch.setattr(
-        c.nlp, "pack", lambda U, X: np.full(c.nlp.n_w, np.nan)
-    )  # a NaN start makes fatrop return NaN with status 0
+    solve = c._call._eval
+
+    def from_nan():  # a NaN start makes fatrop return NaN with status 0
+        c._call.x0[:] = np.nan
+        solve()
+
+    monkeypatch.setattr(c._call, "_eval", from_nan)
     res = c.step(x0, target)
     assert res.info["solver_status"] == "0"
     assert res.status == "failed" and np.isfinite(res.u).all()
@@ -237,3 +241,19 @@ def test_jit_options_use_the_checked_compiler(monkeypatch):
         assert opts["jit"] and opts["compiler"] == "shell"
         assert opts["jit_options"]["compiler"] == opts["jit_options"]["linker"] == compiler
         assert opts["jit_options"]["flags"] == list(ipopt_mod.JIT_FLAGS)
+
+
+@pytest.mark.parametrize("cls", [FatropController, IpoptController])
+def test_records_of_a_successful_solve_are_filled_after_the_clocks(cls):
+    """A successful solve is known from the call itself (error_on_fail); the iteration count
+    and status text come from stats() in StepResult.bookkeeping, after the timed region."""
+    c = cls(SETTINGS, ROBOT)
+    seen = []
+    read = c._read_stats
+    c._read_stats = lambda res: (seen.append(math.isfinite(res.wall_time_s)), read(res))[1]
+    res = c.step(*_cases(1)[0])
+    assert res.status == "ok" and res.bookkeeping is None
+    assert seen == [True]  # called once, with the wall time already taken
+    stats = c._call.stats()
+    assert res.iterations == stats["iter_count"] > 0
+    assert res.info["solver_status"] == str(stats["return_status"])

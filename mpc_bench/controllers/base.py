@@ -45,6 +45,9 @@ class StepResult:
     cost_pending: bool = field(default=False, repr=False)
     #: predicts the plan's states when :attr:`X` is first read (set by Controller.step)
     predict: Callable[[], np.ndarray] | None = field(default=None, repr=False)
+    #: fills in what only the records need (an NLP solver's iteration count and status text),
+    #: run by Controller.step after its clocks stop
+    bookkeeping: Callable[[StepResult], None] | None = field(default=None, repr=False)
     _X: np.ndarray | None = field(default=None, repr=False)
 
     @property
@@ -117,22 +120,30 @@ class Controller(ABC):
         (``perf_counter_ns``) and by this thread's CPU time (``thread_time_ns``), so that a
         deadline miss can be told apart from a preemption (wall over the budget, CPU under
         it).  Bookkeeping for the metrics (the plan's smoothed cost, when the controller did
-        not need it) comes after the clocks stop; the predicted states only when read
-        (:attr:`StepResult.X`).
+        not need it; :attr:`StepResult.bookkeeping`) comes after the clocks stop; the
+        predicted states only when read (:attr:`StepResult.X`).
         """
         x0 = np.asarray(x0, dtype=float)
         c = time.thread_time_ns()
         t = time.perf_counter_ns()
-        xdot_d = desired_velocity(x0, target, self.cfg)
-        res = self._solve(x0, target, xdot_d)
+        res = self._step(x0, target)
         wall = time.perf_counter_ns() - t
         cpu = time.thread_time_ns() - c
         res.wall_time_s, res.cpu_time_s = wall * 1e-9, cpu * 1e-9
+        if res.bookkeeping is not None:
+            res.bookkeeping(res)
+            res.bookkeeping = None
         if res.U is not None:
             if res.cost_pending:
-                res.cost, res.cost_pending = self.smoothed_cost(x0, xdot_d, res.U), False
+                res.cost, res.cost_pending = self.smoothed_cost(x0, res.xdot_d, res.U), False
             res.predict = partial(self.problem.predict, x0, res.U)
         return res
+
+    def _step(self, x0: np.ndarray, target) -> StepResult:
+        """The timed work of :meth:`step`: ẋ_d (eq. 18-22), then :meth:`_solve`.  A controller
+        that computes ẋ_d inside its own compiled step (``pmp`` with ``backend=c``) overrides
+        this and fills :attr:`StepResult.xdot_d` itself."""
+        return self._solve(x0, target, desired_velocity(x0, target, self.cfg))
 
     def smoothed_cost(self, x0, xdot_d, U) -> float:
         return self.eval_problem.cost(x0, xdot_d, U, "smoothed")
@@ -148,6 +159,7 @@ class Controller(ABC):
         cost=None,
         solver_time_s: float = math.nan,
         info=None,
+        bookkeeping: Callable[[StepResult], None] | None = None,
     ) -> StepResult:
         """The StepResult of a plan U with u_0; pass ``cost`` (the smoothed cost of
         docs/problem.md) when the controller already has it, else :meth:`step` computes it, and
@@ -162,6 +174,7 @@ class Controller(ABC):
             solver_time_s=solver_time_s,
             info=info or {},
             cost_pending=cost is None,
+            bookkeeping=bookkeeping,
         )
 
     # ---------------------------------------------------------------- to implement

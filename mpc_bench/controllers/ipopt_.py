@@ -11,8 +11,11 @@ warm-started from the previous solution shifted by one stage, primal *and* dual 
 
 IPOPT's ``return_status`` is mapped by :func:`map_status`; on a failed step (or an exception
 inside CasADi, or a non-finite iterate) the step returns the shifted previous plan, which also
-becomes the next warm start, with its duals cleared.  ``solver_time_s`` is IPOPT's own
-``t_wall_total``; the wall time of the whole call is taken by :meth:`Controller.step`.
+becomes the next warm start, with its duals cleared.  The solver is called on numpy buffers
+allocated once (:class:`mpc_bench.casadi_model.SolverCall`), not with keyword arguments: that
+saves the conversion of every input and output to a CasADi ``DM`` (docs/solvers.md).
+``solver_time_s`` is the wall time of that call (CasADi's own ``t_wall_total`` is not kept
+per call on a buffer); the wall time of the whole step is taken by :meth:`Controller.step`.
 
 With ``constraints = limits`` (docs/constraints.md) the NLP is
 :func:`mpc_bench.casadi_model.build_ipopt_limits_nlp` instead: the slack S as decision, the 2MN
@@ -33,8 +36,9 @@ from typing import Any
 import numpy as np
 
 from ..casadi_model import (
-    N_PARAM,
+    CALL_OPTIONS,
     LimitsNLP,
+    SolverCall,
     build_ipopt_limits_nlp,
     build_ipopt_nlp,
     jit_compiler,
@@ -96,7 +100,7 @@ class IpoptController(Controller):
                     self.tol,
                     max_iter=MAX_ITER,
                     warm_start=True,
-                    options=self._extra_options,
+                    options={**CALL_OPTIONS, **self._extra_options},
                 )
             )
             return
@@ -108,7 +112,7 @@ class IpoptController(Controller):
                 self.tol,
                 max_iter=MAX_ITER,
                 warm_start=True,
-                options=self._extra_options,
+                options={**CALL_OPTIONS, **self._extra_options},
             )
         )
 
@@ -116,14 +120,14 @@ class IpoptController(Controller):
         """Take ``nlp`` as this controller's solver (the settings already read)."""
         self.nlp = nlp
         self._solver = self.nlp.solver
-        self._zeros_g = np.zeros(self.nlp.n_g)
-        #: bounds of the constrained NLP (rows and variables), None for the plain one
-        self._bounds: dict[str, np.ndarray] | None = (
-            {"lbx": nlp.lbx, "ubx": nlp.ubx, "lbg": nlp.lbg, "ubg": nlp.ubg}
-            if isinstance(nlp, LimitsNLP)
-            else None
-        )
-        self._p = np.empty(N_PARAM)
+        # the solver called on buffers allocated once (no DM conversions per step)
+        self._call = SolverCall(self._solver)
+        #: the constrained NLP's bounds (rows and variables) are fixed: written once here; the
+        #: plain NLP's are SolverCall's defaults (free variables, equality defects)
+        self._limits_nlp = isinstance(nlp, LimitsNLP)
+        if self._limits_nlp:
+            for name in ("lbx", "ubx", "lbg", "ubg"):
+                getattr(self._call, name)[:] = getattr(nlp, name)
 
     def _reset(self) -> None:
         N = self.cfg.N
@@ -149,40 +153,41 @@ class IpoptController(Controller):
         return self.limits.excess(rates)
 
     def _solve(self, x0, target, xdot_d) -> StepResult:
-        nlp = self.nlp
+        nlp, call = self.nlp, self._call
         U_warm = shift_plan(self._U)
         X_warm = self._warm_states(x0, U_warm) if nlp.shooting == "multiple" else None
-        self._p[:4] = x0
-        self._p[4:] = xdot_d
-        args = {
-            "x0": nlp.pack(U_warm, X_warm),
-            "p": self._p,
-            "lam_x0": nlp.shift_lam_x(self._lam_x),
-        }
-        if self._bounds is not None:
-            args.update(self._bounds, lam_g0=nlp.shift_lam_g(self._lam_g))
-            args["x0"] = nlp.pack(U_warm, X_warm, self._warm_slack(x0, U_warm, X_warm))
-        elif nlp.n_g:
-            args.update(lbg=self._zeros_g, ubg=self._zeros_g, lam_g0=nlp.shift_lam_g(self._lam_g))
-        raw, iters, t_solver, sol = "unknown", 0, math.nan, None
-        if not (np.isfinite(x0).all() and np.isfinite(xdot_d).all()):
+        if self._limits_nlp:
+            call.x0[:] = nlp.pack(U_warm, X_warm, self._warm_slack(x0, U_warm, X_warm))
+        else:
+            call.x0[:] = nlp.pack(U_warm, X_warm)
+        call.p[:4] = x0
+        call.p[4:] = xdot_d
+        call.lam_x0[:] = nlp.shift_lam_x(self._lam_x)
+        if nlp.n_g:
+            call.lam_g0[:] = nlp.shift_lam_g(self._lam_g)
+        raw, iters, t_solver, solved, book = "unknown", 0, math.nan, False, None
+        if not np.isfinite(call.p).all():  # p = (x0, xdot_d)
             raw = "not solved: non-finite x0 or xdot_d"  # IPOPT would only fail on it
         else:
             try:
-                sol = self._solver(**args)
-                stats = self._solver.stats()
-                raw = str(stats.get("return_status", "unknown"))
-                iters = int(stats.get("iter_count", 0))
-                t_solver = float(stats.get("t_wall_total", math.nan))
+                if call():
+                    # success: Solve_Succeeded or Solved_To_Acceptable_Level, both "ok" (CasADi's
+                    # third, Feasible_Point_Found, needs as many constraints as variables); the
+                    # exact text and the iterations are records, read after the clocks stop
+                    raw, book = "Solve_Succeeded", self._read_stats
+                else:
+                    stats = call.stats()
+                    raw = str(stats.get("return_status", "unknown"))
+                    iters = int(stats.get("iter_count", 0))
+                t_solver, solved = call.wall_time_s, True
             except Exception as exc:  # a solver failure is a recorded step
                 raw = f"exception: {type(exc).__name__}: {exc}"
         status = map_status(raw)
         U = X = None
-        if sol is not None and status != "failed":
-            w = np.asarray(sol["x"], dtype=float).ravel()
+        if solved and status != "failed":
+            # copies: the call's buffers are overwritten by the next step
+            w, lam_x, lam_g = call.x.copy(), call.lam_x.copy(), call.lam_g.copy()
             U, X = nlp.unpack(w)
-            lam_x = np.asarray(sol["lam_x"], dtype=float).ravel()
-            lam_g = np.asarray(sol["lam_g"], dtype=float).ravel()
             if not (np.isfinite(w).all() and np.isfinite(lam_x).all() and np.isfinite(lam_g).all()):
                 status, U = "failed", None
         info: dict[str, Any] = {
@@ -209,7 +214,15 @@ class IpoptController(Controller):
             self._X = X
             self._lam_x, self._lam_g = lam_x, lam_g
         self._U = U
-        return self.plan_result(x0, xdot_d, U, status, iters, solver_time_s=t_solver, info=info)
+        return self.plan_result(
+            x0, xdot_d, U, status, iters, solver_time_s=t_solver, info=info, bookkeeping=book
+        )
+
+    def _read_stats(self, res: StepResult) -> None:
+        """The records of a successful solve (StepResult.bookkeeping): iterations, status."""
+        stats = self._call.stats()
+        res.iterations = int(stats.get("iter_count", 0))
+        res.info["solver_status"] = str(stats.get("return_status", "unknown"))
 
 
 #: Compiler flags of ``ipopt-jit``.  -O1: on the project's loaded 2-core machine, 150 cold
