@@ -34,6 +34,7 @@ Definitions (README, "Metrics"):
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -41,6 +42,7 @@ import numpy as np
 
 from .problem import POLE_BAND, RHO_HOLD, Problem
 from .records import GapSummary, RunMetrics
+from .reductions import PairwiseSum, percentiles
 from .robot import wrap_angle
 
 REACH_TOL = 0.05  #: [rad]
@@ -119,6 +121,57 @@ def time_metrics(wall, cpu, solver, budget_s: float) -> dict[str, Any]:
         "deadline_misses": misses,
         "deadline_misses_cpu": by_cpu,
         "deadline_misses_preempted": preempted,
+        "budget_s": budget_s,
+    }
+
+
+def time_metrics_streamed(
+    blocks: Callable[[], Iterable[dict[str, np.ndarray]]], n: int, budget_s: float
+) -> dict[str, Any]:
+    """:func:`time_metrics` of the ``n`` steps that ``blocks()`` yields a chunk at a time
+    (``wall_time_s``, ``cpu_time_s``, ``solver_time_s``), without holding the columns:
+    counts, maxima and numpy's own sum as running reductions, the percentiles by exact
+    selection over a few passes (:func:`mpc_bench.reductions.percentiles`)."""
+    cols = {"wall": "wall_time_s", "cpu": "cpu_time_s", "solver": "solver_time_s"}
+
+    def column(key: str) -> Callable[[], Iterator[np.ndarray]]:
+        if key == "overhead":
+            return lambda: (b["wall_time_s"] - b["solver_time_s"] for b in blocks())
+        return lambda: (b[cols[key]] for b in blocks())
+
+    finite = dict.fromkeys(("wall", "cpu", "solver", "overhead"), 0)
+    misses = by_cpu = 0
+    wall_max, wall_n = -math.inf, 0
+    wall_sum = PairwiseSum(n)  # np.nanmean: the sum over every step, nan counted as 0
+    for b in blocks():
+        wall, cpu, solver = b["wall_time_s"], b["cpu_time_s"], b["solver_time_s"]
+        for key, x in (("wall", wall), ("cpu", cpu), ("solver", solver)):
+            finite[key] += int(np.isfinite(x).sum())
+        finite["overhead"] += int(np.isfinite(wall - solver).sum())
+        over = wall > budget_s
+        misses += int(over.sum())
+        by_cpu += int((over & (cpu > budget_s)).sum())
+        seen = ~np.isnan(wall)
+        wall_n += int(seen.sum())
+        if seen.any():
+            wall_max = max(wall_max, float(wall[seen].max()))
+        wall_sum.add(np.where(seen, wall, 0.0))
+    wall_p = percentiles(column("wall"), (50, 95, 99), finite["wall"])
+    cpu_p = percentiles(column("cpu"), (50, 99), finite["cpu"])
+    any_finite = finite["wall"] > 0
+    return {
+        "time_p50_s": wall_p[0],
+        "time_p95_s": wall_p[1],
+        "time_p99_s": wall_p[2],
+        "time_max_s": wall_max if any_finite else math.nan,
+        "time_mean_s": wall_sum.value / wall_n if any_finite else math.nan,
+        "cpu_time_p50_s": cpu_p[0],
+        "cpu_time_p99_s": cpu_p[1],
+        "solver_time_p50_s": percentiles(column("solver"), (50,), finite["solver"])[0],
+        "wrapper_overhead_p50_s": percentiles(column("overhead"), (50,), finite["overhead"])[0],
+        "deadline_misses": misses,
+        "deadline_misses_cpu": by_cpu,
+        "deadline_misses_preempted": misses - by_cpu,
         "budget_s": budget_s,
     }
 
@@ -432,35 +485,43 @@ class StepStats:
     """Reductions of the per-step arrays, fed a chunk at a time (:data:`CHUNKED` rows), for
     the closed-loop metrics a streamed run can no longer compute from whole arrays.
 
-    The realised stage costs and squared input changes are element-wise per step, so they
-    are kept (S floats each) and summed once at the end exactly as
-    :func:`mpc_bench.metrics.closed_loop_metrics` sums the whole arrays: the numbers do not
-    depend on the chunk size.  Sign changes and finiteness are exact running counts."""
+    The realised stage costs and squared input changes are element-wise per step; their sums
+    are numpy's pairwise sums over the whole run, reproduced as the chunks come
+    (:class:`mpc_bench.reductions.PairwiseSum`), so that the numbers are those of one
+    ``np.sum`` over whole arrays and do not depend on the chunk size.  Sign changes, status
+    counts and the sums of iterations and evaluations (integers) are exact running counts."""
 
-    def __init__(self, problem) -> None:
+    def __init__(self, problem, n_steps: int) -> None:
         self.problem = problem
-        self._stage: list[np.ndarray] = []
-        self._du_sq: list[np.ndarray] = []
+        self._stage = PairwiseSum(n_steps)
+        self._du_sq = PairwiseSum(max(n_steps - 1, 0))
         self._u_last: np.ndarray | None = None
         self._sign_last: list[int] = [0, 0]  # last sign beyond the deadband (0: none yet)
         self.sign_changes = [0, 0]  #: of x0's φ̇ and θ̇
         self.u_finite = True
+        self.steps = 0
+        self.iterations = 0  #: sum over the steps
+        #: [sum, count] of the finite evaluation counts (``np.mean`` of the finite ones)
+        self.evaluations = {"evaluations": [0.0, 0], "cost_evaluations": [0.0, 0]}
+        self.status_codes: dict[int, int] = {}  #: steps per ``Trace.status_code``
 
     def add(self, block: dict[str, np.ndarray]) -> None:
         u, x0, xdot_d = block["u"], block["x0"], block["xdot_d"]
         cfg = self.problem.cfg
+        self.steps += u.shape[0]
         # a diverged run has huge values by design: its metrics say so (inf), without warnings
         with np.errstate(over="ignore", invalid="ignore"):
             ev = x0[:, 2:] - xdot_d
-            self._stage.append(
+            self._stage.add(
                 0.5 * cfg.r * (u**2).sum(1)
                 + 0.5 * (cfg.q33 * ev[:, 0] ** 2 + cfg.q44 * ev[:, 1] ** 2)
                 + self.problem.potential(x0[:, :2], "smoothed")
             )
             uu = u if self._u_last is None else np.vstack([self._u_last, u])
             du = np.diff(uu, axis=0)
-            self._du_sq.append((du**2).sum(1))
-        self._u_last = u[-1:].copy()
+            self._du_sq.add((du**2).sum(1))
+        if u.shape[0]:
+            self._u_last = u[-1:].copy()
         self.u_finite = self.u_finite and bool(np.isfinite(u).all())
         for j in range(2):
             v = x0[:, 2 + j]
@@ -471,14 +532,34 @@ class StepStats:
             self.sign_changes[j] += int((sg[1:] != sg[:-1]).sum())
             self.sign_changes[j] += int(self._sign_last[j] != 0 and sg[0] != self._sign_last[j])
             self._sign_last[j] = int(sg[-1])
+        if "iterations" in block:
+            self.iterations += int(block["iterations"].sum())
+        for key, acc in self.evaluations.items():
+            if key in block:
+                x = np.asarray(block[key], dtype=float)
+                x = x[np.isfinite(x)]
+                # integer counts: their float sum is exact in any order, as numpy's is
+                acc[0] += float(x.sum())
+                acc[1] += int(x.size)
+        if "status_code" in block:
+            for c, m in zip(*np.unique(block["status_code"], return_counts=True), strict=True):
+                self.status_codes[int(c)] = self.status_codes.get(int(c), 0) + int(m)
 
-    def stage_cost(self) -> np.ndarray:
-        """(S,) realised smoothed stage cost of every step."""
-        return np.concatenate(self._stage) if self._stage else np.zeros(0)
+    def closed_loop_cost(self) -> float:
+        """Σ of the realised smoothed stage cost over the steps (``np.sum``)."""
+        return self._stage.value
 
-    def du_sq(self) -> np.ndarray:
-        """(S - 1,) squared norm of the input change between consecutive steps."""
-        return np.concatenate(self._du_sq) if self._du_sq else np.zeros(0)
+    def du_rms(self) -> float:
+        """RMS of the input change between consecutive steps (0 for a single step)."""
+        n = self._du_sq.n
+        return float(np.sqrt(self._du_sq.value / n)) if n else 0.0
+
+    def mean_evaluations(self, key: str) -> float:
+        total, n = self.evaluations[key]
+        return total / n if n else math.nan
+
+    def status_counts(self, names: list[str]) -> dict[str, int]:
+        return {names[c]: m for c, m in self.status_codes.items()}
 
 
 def angle_errors(ref: np.ndarray, resp: np.ndarray) -> np.ndarray:
@@ -511,6 +592,51 @@ def tracking_lag(
         if not e.size:
             continue
         rms = float(np.sqrt(np.mean(e * e)))
+        if rms < best_rms:
+            best, best_rms = L * dt, rms
+    return best, (best_rms if math.isfinite(best_rms) else math.nan)
+
+
+def tracking_lag_streamed(
+    read: Callable[[int, int], tuple[np.ndarray, np.ndarray]],
+    n: int,
+    dt: float,
+    max_lag: float = LAG_MAX,
+    chunk: int = 1000,
+) -> tuple[float, float]:
+    """:func:`tracking_lag` of ``n`` steps whose (ref, resp) rows ``start:stop`` come from
+    ``read``, a chunk (and the lag window after it) at a time.  Two passes: the finite errors
+    per lag are counted, then summed as numpy sums them over the whole array
+    (:class:`~mpc_bench.reductions.PairwiseSum`), so the result is :func:`tracking_lag`'s to
+    the bit."""
+    if n < 1:
+        return math.nan, math.nan
+    lags = min(round(max_lag / dt), n - 1) + 1
+
+    def each(feed: Callable[[int, np.ndarray], None]) -> None:
+        for start in range(0, n, chunk):
+            stop = min(start + chunk, n)
+            ref, resp = read(start, min(stop + lags - 1, n))
+            for L in range(lags):
+                hi = min(stop, n - L)  # steps k in [start, hi) have a response k + L
+                if hi <= start:
+                    continue
+                e = angle_errors(ref[: hi - start], resp[L : L + hi - start])
+                feed(L, e[np.isfinite(e)])
+
+    counts = [0] * lags
+
+    def count(L: int, e: np.ndarray) -> None:
+        counts[L] += e.size
+
+    each(count)
+    sums = [PairwiseSum(c) for c in counts]
+    each(lambda L, e: sums[L].add(e * e))
+    best, best_rms = math.nan, math.inf
+    for L in range(lags):
+        if not counts[L]:
+            continue
+        rms = float(np.sqrt(sums[L].value / counts[L]))
         if rms < best_rms:
             best, best_rms = L * dt, rms
     return best, (best_rms if math.isfinite(best_rms) else math.nan)
@@ -577,26 +703,39 @@ class _SetPointLike:
 def _closed_loop_metrics(trace, scenario, problem: Problem, steer_rate_max) -> dict[str, Any]:
     st = plant_stats(trace, scenario, problem).finish()
     rts = st.reach_times()
-    statuses = trace.status
-    diverged = statuses.count("diverged")
-    failed = statuses.count("failed")
-    # realised stage cost at each step (smoothed cost, docs/problem.md) and the input
-    # changes: reduced chunk by chunk by the simulator (a streamed run keeps no whole x0/u),
-    # else (another problem, a hand-made trace) from the whole arrays, the same way
+    # the per-step reductions: made chunk by chunk by the simulator (a streamed run keeps no
+    # whole step array), else (another problem, a hand-made trace) from the whole arrays,
+    # the same way
     ss = getattr(trace, "step_stats", None)
+    streamed = not getattr(trace, "steps_kept", True)
     if ss is None or ss.problem is not problem:
-        ss = StepStats(problem)
+        ss = StepStats(problem, trace.u.shape[0])
         ss.add({"u": trace.u, "x0": trace.x0, "xdot_d": trace.xdot_d})
-    stage, du_sq = ss.stage_cost(), ss.du_sq()
+    if streamed:
+        counts = ss.status_counts(trace.status_names)
+        diverged, failed = counts.get("diverged", 0), counts.get("failed", 0)
+        evals = ss.mean_evaluations("evaluations")
+        cost_evals = ss.mean_evaluations("cost_evaluations")
+        dt = trace.dt
+
+        def read(start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
+            b = trace.step_block(start, stop)
+            return b["target"], b["actual_end"]
+
+        lag, lag_rms = tracking_lag_streamed(read, trace.n_steps, dt)
+    else:
+        statuses = trace.status
+        diverged = statuses.count("diverged")
+        failed = statuses.count("failed")
+        evals = _mean_or_nan(trace.evaluations)
+        cost_evals = _mean_or_nan(trace.cost_evaluations)
+        dt = float(trace.t[1] - trace.t[0]) if trace.t.size > 1 else math.nan
+        lag, lag_rms = tracking_lag(trace.target, trace.actual_end, dt)
     finite = bool(st.finite and ss.u_finite)
-    dt = float(trace.t[1] - trace.t[0]) if trace.t.size > 1 else math.nan
-    lag, lag_rms = tracking_lag(trace.target, trace.actual_end, dt)
     r_min = st.r_min if math.isfinite(st.r_min) else math.nan
     peak_cmd = st.peak["bd_cmd"]
     reached = all(t is not None for t in rts)
     safe = is_safe(r_min, peak_cmd, steer_rate_max)
-    evals = _mean_or_nan(trace.evaluations)
-    cost_evals = _mean_or_nan(trace.cost_evaluations)
     return {
         "evaluations_mean": evals,
         "cost_evaluations_mean": cost_evals,
@@ -616,8 +755,8 @@ def _closed_loop_metrics(trace, scenario, problem: Problem, steer_rate_max) -> d
         "fighting_residual_rms": st.rms("resid"),
         "sign_changes_dphi": ss.sign_changes[0],
         "sign_changes_dtheta": ss.sign_changes[1],
-        "du_rms": float(np.sqrt(np.mean(du_sq))) if du_sq.size else 0.0,
-        "closed_loop_cost": float(stage.sum()),
+        "du_rms": ss.du_rms(),
+        "closed_loop_cost": ss.closed_loop_cost(),
         "track_rms_rho": st.track_rms("rho"),
         "track_max_rho": st.track_max("rho"),
         "track_rms_phi": st.track_rms("phi"),
@@ -675,28 +814,34 @@ def compute_gaps(trace, controller, every: int, reference=None) -> Gaps | None:
     """
     from .reference import ReferenceSolver, gap, reference_failed
 
-    if trace.U is None or every <= 0:
+    if not trace.planned or every <= 0:
         return None
     ref = reference or ReferenceSolver(controller.cfg, controller.robot.singular_points())
-    steps = np.arange(0, trace.t.size, every)  # t is whole in either path
+    S = trace.n_steps or trace.t.size  # a hand-made trace may not say
+    steps = np.arange(0, S, every)
     J_star = np.full(steps.size, np.nan)
     g_abs, g_rel = np.full(steps.size, np.nan), np.full(steps.size, np.nan)
     fails = unsolved = false_ok = 0
-    for n, k in enumerate(steps):
-        U = trace.plan(k)
-        if U is None or not np.isfinite(U).all():
-            continue
-        # a streamed run keeps x0 and xdot_d of the planned steps only (Trace.plan_state)
-        x0, xdot_d = trace.plan_state(k)
-        res = ref.solve(x0, xdot_d, [U, np.zeros_like(U)])
-        if res.status != "ok":  # no start converged: no trustworthy J* at this step
-            unsolved += 1
-            continue
-        J = controller.eval_problem.cost(x0, xdot_d, U, "smoothed")
-        J_star[n] = res.J_star
-        g_abs[n], g_rel[n] = gap(J, res.J_star)
-        fails += bool(reference_failed(J, res.J_star))
-        false_ok += bool(trace.status[k] == "ok" and g_rel[n] > FALSE_SUCCESS_RTOL)
+    # the planned steps in order (from memory, or a streamed run's spill a block at a time);
+    # those that are gap steps are solved, in step order (the reference warm-starts)
+    for b in trace.plan_blocks():
+        for j, k in enumerate(b["step"].tolist()):
+            if k % every:
+                continue
+            n = k // every
+            U = b["U"][j]
+            if not np.isfinite(U).all():
+                continue
+            x0, xdot_d = b["x0"][j], b["xdot_d"][j]
+            res = ref.solve(x0, xdot_d, [U, np.zeros_like(U)])
+            if res.status != "ok":  # no start converged: no trustworthy J* at this step
+                unsolved += 1
+                continue
+            J = controller.eval_problem.cost(x0, xdot_d, U, "smoothed")
+            J_star[n] = res.J_star
+            g_abs[n], g_rel[n] = gap(J, res.J_star)
+            fails += bool(reference_failed(J, res.J_star))
+            false_ok += bool(b["status"][j] == "ok" and g_rel[n] > FALSE_SUCCESS_RTOL)
     ok = np.isfinite(g_rel)
     summary = GapSummary(
         gap_abs_median=percentile(g_abs[ok], 50),

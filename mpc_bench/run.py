@@ -21,7 +21,13 @@ import numpy as np
 from . import io
 from .controllers import build_controller
 from .errors import ConfigError
-from .metrics import Gaps, closed_loop_metrics, compute_gaps, time_metrics
+from .metrics import (
+    Gaps,
+    closed_loop_metrics,
+    compute_gaps,
+    time_metrics,
+    time_metrics_streamed,
+)
 from .records import Environment, RunMetrics, RunRecord
 from .results import RUN_JSON, TRACE_CSV
 from .robot import load_undercarriage
@@ -114,12 +120,20 @@ def run_cell(
         keep_steps=(record_plant or keep_plans) if keep_steps is None else keep_steps,
     )
     gaps = compute_gaps(trace, ctrl, gap_every) if ctrl.plans else None
+    budget_s = settings["budget_ms"] * 1e-3
+    ss = trace.step_stats
+    assert ss is not None  # the simulator always reduces the steps
+    if trace.steps_kept:
+        times = time_metrics(trace.wall_time_s, trace.cpu_time_s, trace.solver_time_s, budget_s)
+        status_counts = {s: trace.status.count(s) for s in sorted(set(trace.status))}
+    else:  # from the spill, a chunk at a time
+        times = time_metrics_streamed(trace.step_blocks, trace.n_steps, budget_s)
+        status_counts = dict(sorted(ss.status_counts(trace.status_names).items()))
     metrics = RunMetrics(
-        **time_metrics(
-            trace.wall_time_s, trace.cpu_time_s, trace.solver_time_s, settings["budget_ms"] * 1e-3
-        ),
+        **times,
         setup_time_s=trace.build_time_s,
-        iterations_mean=float(np.mean(trace.iterations)),
+        # the sum of integers is exact in any order: np.mean's, to the bit
+        iterations_mean=ss.iterations / trace.n_steps,
         **closed_loop_metrics(trace, sc, ctrl.eval_problem, steer_rate_max=robot.steer_rate_max),
         gap=None if gaps is None else gaps.summary,
     )
@@ -134,7 +148,7 @@ def run_cell(
         scenario_def=io.to_jsonable(sc.to_dict()),
         environment=Environment(**io.environment()),
         metrics=metrics,
-        status_counts={s: trace.status.count(s) for s in sorted(set(trace.status))},
+        status_counts=status_counts,
         errors=[str(e) for e in trace.info.get("errors", [])[:20]],
         n_steps=int(trace.n_steps),
         trace_csv=TRACE_CSV,
@@ -194,40 +208,37 @@ def trace_rows(outcome: RunOutcome, start: int = 0, stop: int | None = None) -> 
     S = tr.n_steps
     stop = S if stop is None else min(stop, S)
     b = tr.step_block(start, stop)  # from memory, or read back from a streamed run's spill
-    gap_abs = np.full(S, math.nan)
-    gap_rel = np.full(S, math.nan)
-    j_star = np.full(S, math.nan)
+    n = max(0, stop - start)
+    gap_abs, gap_rel, j_star = (np.full(n, math.nan) for _ in range(3))
     g = outcome.gaps
-    if g is not None:
-        gap_abs[g.steps] = g.gap_abs
-        gap_rel[g.steps] = g.gap_rel
-        j_star[g.steps] = g.J_star
-    nan_col = np.full(S, math.nan)
-    evals = tr.evaluations if tr.evaluations is not None else nan_col
-    cost_evals = tr.cost_evaluations if tr.cost_evaluations is not None else nan_col
+    if g is not None:  # the gap steps of these rows only
+        lo, hi = np.searchsorted(g.steps, [start, stop])
+        rows_g = g.steps[lo:hi] - start
+        gap_abs[rows_g], gap_rel[rows_g] = g.gap_abs[lo:hi], g.gap_rel[lo:hi]
+        j_star[rows_g] = g.J_star[lo:hi]
+    names = tr.status_names
     rows = []
-    for k in range(start, stop):
-        r = k - start
+    for r in range(n):
         rows.append(
             [
-                float(tr.t[k]),
+                float(b["t"][r]),
                 int(b["setpoint_index"][r]),
-                *map(float, tr.target[k]),
+                *map(float, b["target"][r]),
                 *map(float, b["meas"][r]),
                 *map(float, b["x0"][r]),
                 *map(float, b["xdot_d"][r]),
                 *map(float, b["u"][r]),
-                tr.status[k],
-                int(tr.iterations[k]),
-                float(evals[k]),
-                float(cost_evals[k]),
+                names[int(b["status_code"][r])],
+                int(b["iterations"][r]),
+                float(b["evaluations"][r]),
+                float(b["cost_evaluations"][r]),
                 float(b["cost"][r]),
-                float(tr.wall_time_s[k]),
-                float(tr.cpu_time_s[k]),
-                float(tr.solver_time_s[k]),
-                float(gap_abs[k]),
-                float(gap_rel[k]),
-                float(j_star[k]),
+                float(b["wall_time_s"][r]),
+                float(b["cpu_time_s"][r]),
+                float(b["solver_time_s"][r]),
+                float(gap_abs[r]),
+                float(gap_rel[r]),
+                float(j_star[r]),
                 float(b["steer_peak_cmd"][r]),
                 float(b["residual_max"][r]),
                 *map(float, b["beta_sp_end"][r]),

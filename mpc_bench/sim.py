@@ -34,6 +34,7 @@ from __future__ import annotations
 import bisect
 import math
 import tempfile
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -49,14 +50,24 @@ STEER_GAIN = 30.0
 LIMIT_FRACTION = 0.999
 #: steps per chunk of a streamed run (``keep_steps=False``): the ring of per-step rows
 CHUNK = 1000
-#: the per-step arrays a streamed run keeps one chunk of (the other ones are kept whole)
+#: the per-step arrays, of which a streamed run keeps one chunk (a ring) and spills the rest
 CHUNKED = (
+    "t",
+    "target",
     "setpoint_index",
     "meas",
     "x0",
     "xdot_d",
     "u",
+    "status_code",
+    "iterations",
+    "evaluations",
+    "cost_evaluations",
     "cost",
+    "wall_time_s",
+    "cpu_time_s",
+    "solver_time_s",
+    "actual_end",
     "steer_peak_cmd",
     "residual_max",
     "beta_sp_end",
@@ -64,28 +75,34 @@ CHUNKED = (
     "beta_end",
     "beta_dot_end",
 )
+#: the rows of the planned steps a streamed run spills for the gaps (the plan flattened)
+PLAN_FIELDS = ("step", "U", "x0", "xdot_d", "status_code")
 
 
 class StepSpill:
-    """The :data:`CHUNKED` rows of a streamed run on disk: an anonymous temporary file
-    (deleted when closed or collected) of float64 rows, appended a chunk at a time and read
-    back a block at a time to render trace.csv after the run (whose gap columns are known
-    only then).  float64 holds the integer set point index exactly."""
+    """Per-step rows of a streamed run on disk: an anonymous temporary file (deleted when
+    closed or collected) of float64 rows, appended a chunk at a time and read back a block at
+    a time, for the metrics that need more than one pass and to render trace.csv after the
+    run (whose gap columns are known only then).  float64 holds the integer columns (set
+    point index, status code, iterations) exactly."""
 
-    def __init__(self) -> None:
+    def __init__(self, names: tuple[str, ...] = CHUNKED) -> None:
         self._fh = tempfile.TemporaryFile()
-        self._widths: list[tuple[str, int, Any]] = []
+        self.names = names
+        self._widths: list[tuple[str, tuple[int, ...], Any]] = []
         self._cols = 0
         self.rows = 0
 
     def write(self, block: dict[str, np.ndarray]) -> None:
         if not self._widths:
-            for name in CHUNKED:
+            for name in self.names:
                 a = block[name]
-                self._widths.append((name, 1 if a.ndim == 1 else a.shape[1], a.dtype))
-            self._cols = sum(w for _, w, _ in self._widths)
-        n = block[CHUNKED[0]].shape[0]
-        rows = np.column_stack([block[name].reshape(n, -1) for name in CHUNKED])
+                self._widths.append((name, a.shape[1:], a.dtype))
+            self._cols = sum(math.prod(w) for _, w, _ in self._widths)
+        n = block[self.names[0]].shape[0]
+        if n == 0:
+            return
+        rows = np.column_stack([block[name].reshape(n, -1) for name in self.names])
         self._fh.seek(0, 2)
         rows.astype(np.float64).tofile(self._fh)
         self.rows += n
@@ -93,15 +110,22 @@ class StepSpill:
     def read(self, start: int, stop: int) -> dict[str, np.ndarray]:
         start, stop = max(0, start), min(stop, self.rows)
         n = max(0, stop - start)
+        if not self._widths:
+            return {}
         self._fh.seek(start * self._cols * 8)
         rows = np.fromfile(self._fh, dtype=np.float64, count=n * self._cols)
         rows = rows.reshape(n, self._cols)
         out, c = {}, 0
-        for name, w, dtype in self._widths:
-            col = rows[:, c : c + w]
-            out[name] = (col[:, 0] if w == 1 else col).astype(dtype)
+        for name, shape, dtype in self._widths:
+            w = math.prod(shape)
+            out[name] = rows[:, c : c + w].reshape((n, *shape)).astype(dtype)
             c += w
         return out
+
+    def blocks(self, size: int = CHUNK) -> Iterator[dict[str, np.ndarray]]:
+        """Every row, ``size`` at a time, in order."""
+        for start in range(0, self.rows, size):
+            yield self.read(start, start + size)
 
     def close(self) -> None:
         self._fh.close()
@@ -111,8 +135,10 @@ class StepSpill:
 class Trace:
     """Everything a run keeps.  Step arrays have length S (control steps); the plant-rate
     (1 ms) samples are reduced on the fly into ``stats`` and kept whole (arrays of length
-    P = S x n_sub) only with ``record_plant`` (plots), so that memory does not grow with the
-    length of a run beyond the S-row step arrays."""
+    P = S x n_sub) only with ``record_plant`` (plots).  A streamed run (``steps_kept`` False)
+    keeps none of its step arrays: they are empty after the run, their rows are in ``spill``
+    (on disk), read back with :meth:`step_blocks`, and the plans of its gap steps in
+    ``plan_spill`` (:meth:`plan_blocks`), so that its memory does not grow with its length."""
 
     # per control step
     t: np.ndarray  #: (S,) time of the step [s]
@@ -122,9 +148,10 @@ class Trace:
     x0: np.ndarray  #: (S, 4) MPC state given to the controller
     xdot_d: np.ndarray  #: (S, 2) held desired velocity
     u: np.ndarray  #: (S, 2) applied input
-    #: (G, N, 2) plans of the steps ``U_steps`` (None for controllers that do not plan)
+    #: (G, N, 2) plans of the steps ``U_steps`` (None for controllers that do not plan, and
+    #: for a streamed run, whose plans are in ``plan_spill``)
     U: np.ndarray | None
-    status: list[str]
+    status: list[str]  #: (S,) status names (empty for a streamed run: ``status_code``)
     iterations: np.ndarray
     cost: np.ndarray  #: smoothed cost of the plan (docs/problem.md)
     wall_time_s: np.ndarray
@@ -138,6 +165,9 @@ class Trace:
     beta_dot_sp_end: np.ndarray  #: (S, M)
     beta_end: np.ndarray  #: (S, M)
     beta_dot_end: np.ndarray  #: (S, M)
+    #: (S,) index of each step's status in ``status_names`` (what the spill can hold)
+    status_code: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    status_names: list[str] = field(default_factory=list)
     #: the running reductions of every plant sample (metrics.PlantStats)
     stats: Any = None
     U_steps: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
@@ -159,10 +189,14 @@ class Trace:
     build_time_s: float = math.nan
     info: dict[str, Any] = field(default_factory=dict)
     n_steps: int = 0  #: control steps S of the run
+    dt: float = math.nan  #: control period [s] (t[k] = k·dt)
+    plan_len: int = 0  #: horizon N of the plans (0: the controller does not plan)
     #: False for a streamed run: the per-step arrays of :data:`CHUNKED` are then empty and
-    #: their rows live in ``spill`` (on disk); the other per-step arrays are always whole
+    #: their rows live in ``spill`` (on disk)
     steps_kept: bool = True
     spill: StepSpill | None = None
+    #: a streamed run's planned steps (:data:`PLAN_FIELDS`), for the gaps
+    plan_spill: StepSpill | None = None
     #: per-step reductions made chunk by chunk (both paths, so both give the same metrics)
     step_stats: StepStats | None = None
     #: (G, 4), (G, 2): x0 and xdot_d of the steps ``U_steps`` (what the gaps need)
@@ -173,9 +207,14 @@ class Trace:
     def plant_recorded(self) -> bool:
         return self.tp is not None
 
+    @property
+    def planned(self) -> bool:
+        """Whether plans were kept (in memory or spilled) for the gaps."""
+        return self.U is not None or self.plan_spill is not None
+
     def plan_state(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """(x0, xdot_d) of step ``k``: from the whole arrays, or for a streamed run from the
-        ones kept with the plans (``k`` must then be one of ``U_steps``)."""
+        """(x0, xdot_d) of step ``k`` of a run that keeps its steps, or of one of the
+        ``U_steps`` of a run that keeps its plans in memory."""
         if self.steps_kept or self.plan_x0 is None or self.plan_xdot_d is None:
             return self.x0[k], self.xdot_d[k]
         i = int(np.searchsorted(self.U_steps, k))
@@ -189,8 +228,33 @@ class Trace:
         assert self.spill is not None
         return self.spill.read(start, stop)
 
+    def step_blocks(self, size: int = CHUNK) -> Iterator[dict[str, np.ndarray]]:
+        """Every step's :data:`CHUNKED` arrays, ``size`` rows at a time, in order."""
+        for start in range(0, self.n_steps, size):
+            yield self.step_block(start, start + size)
+
+    def plan_blocks(self) -> Iterator[dict[str, Any]]:
+        """The planned steps in order, a block at a time: ``step`` (g,), ``U`` (g, N, 2),
+        ``x0`` (g, 4), ``xdot_d`` (g, 2), ``status`` (g status names); nan plans where the
+        controller returned none."""
+        if self.plan_spill is not None:
+            for b in self.plan_spill.blocks():
+                names = [self.status_names[int(c)] for c in b["status_code"]]
+                yield {**b, "step": b["step"].astype(int), "status": names}
+            return
+        if self.U is None:
+            return
+        steps = self.U_steps
+        x0, xd = (
+            (self.x0[steps], self.xdot_d[steps])
+            if self.steps_kept or self.plan_x0 is None or self.plan_xdot_d is None
+            else (self.plan_x0, self.plan_xdot_d)
+        )
+        status = [self.status[k] for k in steps] if self.status else []
+        yield {"step": steps, "U": self.U, "x0": x0, "xdot_d": xd, "status": status}
+
     def plan(self, k: int) -> np.ndarray | None:
-        """The plan U (N, 2) of step ``k`` if it was kept (see ``plan_every``), else None."""
+        """The plan U (N, 2) of step ``k`` if it was kept in memory (see ``plan_every``)."""
         if self.U is None:
             return None
         i = int(np.searchsorted(self.U_steps, k))
@@ -236,9 +300,9 @@ class ClosedLoop:
         ``keep_steps=False`` streams the per-step rows: the arrays of :data:`CHUNKED` are a
         ring of ``chunk`` (default :data:`CHUNK`) rows, written to ``Trace.spill`` (a
         temporary file) whenever the ring is full, so that memory does not grow with the run
-        beyond the few per-step arrays the metrics need whole (times, set points, actual
-        twists: ~15 floats per step).  Both paths reduce the same chunks the same way
-        (:class:`StepStats`), so they give identical metrics and files.
+        at all: every per-step array, and the plans of the gap steps (``Trace.plan_spill``).
+        Both paths reduce the same chunks the same way (:class:`StepStats`), so they give
+        identical metrics and files.
         """
         rb, sc, T, dtp, n_sub = self.robot, self.scenario, self.T, self.dtp, self.n_sub
         M, S = rb.M, self.n_steps
@@ -280,12 +344,18 @@ class ClosedLoop:
         actual_p = np.zeros((n_sub, 3))
 
         C = S if keep_steps else max(1, min(chunk or CHUNK, S))
-        tr = _allocate(S, P, M, controller, record_plant, plan_every, C)
+        tr = _allocate(S, P, M, controller, record_plant, plan_every, C, keep_steps)
         tr.steps_kept = keep_steps
         tr.stats = stats
-        sstats = tr.step_stats = StepStats(controller.eval_problem)
+        tr.dt = T
+        sstats = tr.step_stats = StepStats(controller.eval_problem, S)
+        # a streamed run's planned steps (PLAN_FIELDS rows), spilled with each chunk
+        plan_rows: list[tuple[Any, ...]] | None = None
         if not keep_steps:
             tr.spill = StepSpill()
+            if tr.U_steps.size:
+                tr.plan_spill = StepSpill(PLAN_FIELDS)
+                plan_rows = []
         k0 = 0  # first step of the current chunk
         tr.build_time_s = float(getattr(controller, "build_time_s", math.nan))
         steer_max, steer_acc = rb.steer_rate_max, rb.steer_acc_max
@@ -317,7 +387,9 @@ class ClosedLoop:
                 u = np.zeros(2)
 
             r = k - k0  # row of the step in the chunked arrays (= k when the steps are kept)
-            _record_step(tr, k, r, t, sp, sp_idx, (m_rho, m_phi, m_theta), x0, u, status, res)
+            _record_step(
+                tr, k, r, t, sp, sp_idx, (m_rho, m_phi, m_theta), x0, u, status, res, plan_rows
+            )
 
             # --- commanded ICM trajectory over the period (eq. 9 with u held)
             phi_c = x0[0] + x0[2] * tau + 0.5 * u[0] * tau * tau
@@ -363,7 +435,7 @@ class ClosedLoop:
             cmd = np.column_stack([rho_cs, phi_c, theta_c, dphi_c, dtheta_c])
             stats.add(tp, actual_p, cmd, bd_sp, beta_dot_p, motor_p, resid, at_limit_p, sp)
             # per-step summaries: the trace.csv columns
-            tr.actual_end[k] = actual_p[-1]
+            tr.actual_end[r] = actual_p[-1]
             tr.steer_peak_cmd[r] = np.abs(bd_sp).max()
             tr.residual_max[r] = resid.max()
             tr.beta_sp_end[r], tr.beta_dot_sp_end[r] = b_sp[-1], bd_sp[-1]
@@ -391,6 +463,9 @@ class ClosedLoop:
                 sstats.add(block)
                 if tr.spill is not None:
                     tr.spill.write(block)
+                if tr.plan_spill is not None and plan_rows:
+                    tr.plan_spill.write(_plan_block(plan_rows))
+                    plan_rows.clear()
                 k0 = k + 1
         if not keep_steps:  # the ring holds the last chunk only: say so by keeping nothing
             for name in CHUNKED:
@@ -405,10 +480,14 @@ def _active_setpoint(sc, t):
     return i, (sc.setpoints[i] if i >= 0 else sc.setpoint_at(t))
 
 
-def _allocate(S, P, M, controller, record_plant: bool, plan_every: int, C: int) -> Trace:
-    """The trace's arrays: step arrays of S rows, the :data:`CHUNKED` ones of C rows."""
+def _allocate(
+    S, P, M, controller, record_plant: bool, plan_every: int, C: int, keep_steps: bool
+) -> Trace:
+    """The trace's arrays: the :data:`CHUNKED` ones of C rows (C = S when the steps are kept),
+    the plans in memory only when the steps are (a streamed run spills them)."""
     N = controller.cfg.N if getattr(controller, "plans", False) else 0
     U_steps = np.arange(0, S, plan_every) if (N and plan_every > 0) else np.zeros(0, dtype=int)
+    G = U_steps.size if keep_steps else 0
     plant = (
         dict(
             tp=np.zeros(P),
@@ -426,33 +505,35 @@ def _allocate(S, P, M, controller, record_plant: bool, plan_every: int, C: int) 
         else {}
     )
     tr = Trace(
-        t=np.zeros(S),
-        target=np.zeros((S, 3)),
+        t=np.zeros(C),
+        target=np.zeros((C, 3)),
         setpoint_index=np.zeros(C, dtype=int),
         meas=np.zeros((C, 3)),
         x0=np.zeros((C, 4)),
         xdot_d=np.zeros((C, 2)),
         u=np.zeros((C, 2)),
-        U=np.full((U_steps.size, N, 2), np.nan) if N else None,
+        U=np.full((G, N, 2), np.nan) if N and keep_steps else None,
         U_steps=U_steps,
-        status=[""] * S,
-        iterations=np.zeros(S, dtype=int),
+        status=[""] * S if keep_steps else [],
+        status_code=np.zeros(C, dtype=int),
+        iterations=np.zeros(C, dtype=int),
         cost=np.full(C, np.nan),
-        wall_time_s=np.full(S, np.nan),
-        cpu_time_s=np.full(S, np.nan),
-        solver_time_s=np.full(S, np.nan),
-        actual_end=np.zeros((S, 3)),
+        wall_time_s=np.full(C, np.nan),
+        cpu_time_s=np.full(C, np.nan),
+        solver_time_s=np.full(C, np.nan),
+        actual_end=np.zeros((C, 3)),
         steer_peak_cmd=np.zeros(C),
         residual_max=np.zeros(C),
         beta_sp_end=np.zeros((C, M)),
         beta_dot_sp_end=np.zeros((C, M)),
         beta_end=np.zeros((C, M)),
         beta_dot_end=np.zeros((C, M)),
-        evaluations=np.full(S, np.nan),
-        cost_evaluations=np.full(S, np.nan),
+        evaluations=np.full(C, np.nan),
+        cost_evaluations=np.full(C, np.nan),
         n_steps=S,
-        plan_x0=np.full((U_steps.size, 4), np.nan) if N else None,
-        plan_xdot_d=np.full((U_steps.size, 2), np.nan) if N else None,
+        plan_len=N,
+        plan_x0=np.full((G, 4), np.nan) if N and keep_steps else None,
+        plan_xdot_d=np.full((G, 2), np.nan) if N and keep_steps else None,
     )
     for name, arr in plant.items():
         setattr(tr, name, arr)
@@ -465,37 +546,63 @@ def _record_plant(tr: Trace, sl: slice, **period: np.ndarray) -> None:
         getattr(tr, name)[sl] = arr
 
 
-def _record_step(tr, k, r, t, sp, sp_idx, meas, x0, u, status, res) -> None:
-    """Step ``k`` into the whole arrays (index k) and the chunked ones (index r)."""
-    tr.t[k] = t
-    tr.target[k] = (sp.rho, sp.phi, sp.theta)
+def _status_code(tr: Trace, status: str) -> int:
+    try:
+        return tr.status_names.index(status)
+    except ValueError:
+        tr.status_names.append(status)
+        return len(tr.status_names) - 1
+
+
+def _plan_block(rows: list[tuple[Any, ...]]) -> dict[str, np.ndarray]:
+    """The :data:`PLAN_FIELDS` block of a chunk's planned steps."""
+    return {name: np.array([row[i] for row in rows]) for i, name in enumerate(PLAN_FIELDS)}
+
+
+def _record_step(tr, k, r, t, sp, sp_idx, meas, x0, u, status, res, plan_rows) -> None:
+    """Step ``k`` into row ``r`` of the step arrays (r = k when the steps are kept), and its
+    plan into the plan arrays, or into ``plan_rows`` for a streamed run."""
+    tr.t[r] = t
+    tr.target[r] = (sp.rho, sp.phi, sp.theta)
     tr.setpoint_index[r] = sp_idx
     tr.meas[r] = meas
     tr.x0[r] = x0
     tr.u[r] = u
-    tr.xdot_d[r] = 0.0  # a ring row is reused: clear what a failed step does not set
+    # a ring row is reused: reset what a failed step does not set
+    tr.xdot_d[r] = 0.0
     tr.cost[r] = math.nan
-    tr.status[k] = status
+    tr.iterations[r] = 0
+    tr.wall_time_s[r] = tr.cpu_time_s[r] = tr.solver_time_s[r] = math.nan
+    tr.evaluations[r] = tr.cost_evaluations[r] = math.nan
+    tr.status_code[r] = _status_code(tr, status)
+    if tr.status:
+        tr.status[k] = status
     i = int(np.searchsorted(tr.U_steps, k))
     on_plan = i < tr.U_steps.size and tr.U_steps[i] == k
     if on_plan and tr.plan_x0 is not None:
         tr.plan_x0[i] = x0
-    if res is None:
+    U = None
+    if res is not None:
+        tr.xdot_d[r] = res.xdot_d
+        if on_plan and tr.plan_xdot_d is not None:
+            tr.plan_xdot_d[i] = res.xdot_d
+        tr.iterations[r] = res.iterations
+        tr.cost[r] = res.cost
+        tr.wall_time_s[r] = res.wall_time_s
+        tr.cpu_time_s[r] = res.cpu_time_s
+        tr.solver_time_s[r] = res.solver_time_s
+        tr.evaluations[r] = res.info.get("evaluations", math.nan)
+        tr.cost_evaluations[r] = res.info.get("cost_evaluations", math.nan)
+        U = res.U
+    if not on_plan:  # only the steps the gaps need
         return
-    tr.xdot_d[r] = res.xdot_d
-    if on_plan and tr.plan_xdot_d is not None:
-        tr.plan_xdot_d[i] = res.xdot_d
-    tr.iterations[k] = res.iterations
-    tr.cost[r] = res.cost
-    tr.wall_time_s[k] = res.wall_time_s
-    tr.cpu_time_s[k] = res.cpu_time_s
-    tr.solver_time_s[k] = res.solver_time_s
-    if tr.evaluations is not None and tr.cost_evaluations is not None:
-        tr.evaluations[k] = res.info.get("evaluations", math.nan)
-        tr.cost_evaluations[k] = res.info.get("cost_evaluations", math.nan)
-    if tr.U is not None and res.U is not None and res.U.shape == tr.U.shape[1:]:
-        if on_plan:  # only the steps the gaps need
-            tr.U[i] = res.U
+    if plan_rows is not None:
+        # copied: a controller may hand out views of buffers its next step overwrites
+        ok = U is not None and U.shape == (tr.plan_len, 2)
+        plan = np.array(U, dtype=float) if ok else np.full((tr.plan_len, 2), math.nan)
+        plan_rows.append((k, plan, x0.copy(), tr.xdot_d[r].copy(), tr.status_code[r]))
+    elif tr.U is not None and U is not None and U.shape == tr.U.shape[1:]:
+        tr.U[i] = U
 
 
 def simulate(

@@ -51,7 +51,7 @@ LOWER_LAYERS: list[tuple[str, ...]] = [
 #: UPPER LAYERS — lowest first, all above LOWER_LAYERS.
 UPPER_LAYERS: list[tuple[str, ...]] = [
     # the loop and the records of a run
-    ("settings", "shgeom", "scenario", "records", "tables", "figures"),
+    ("settings", "shgeom", "reductions", "scenario", "records", "tables", "figures"),
     ("results", "metrics"),  # the results store; the metrics of a trace (and their reductions)
     ("sim",),  # the closed loop, reducing its plant samples as it goes (metrics.PlantStats)
     ("run",),  # one cell

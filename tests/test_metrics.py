@@ -318,7 +318,8 @@ def test_streaming_run_equals_the_recorded_one(robot):
     sc = short_scenario(duration=1.2, setpoints=((0.0, 0.3, 0.9, 0.7), (0.6, 0.3, 0.3, 0.2)))
     a = run_cell(sc, "pmp", {"gap_every": 0})
     b = run_cell(sc, "pmp", {"gap_every": 0}, record_plant=True)
-    assert a.trace.tp is None and a.trace.U is not None and a.trace.U.shape[0] == 0
+    # streamed, without gaps: no plant arrays and no plans, in memory or spilled
+    assert a.trace.tp is None and a.trace.U is None and a.trace.plan_spill is None
     assert b.trace.tp is not None and b.trace.tp.size == 60 * 20
     from mpc_bench.records import timing_metric
 
