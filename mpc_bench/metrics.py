@@ -184,10 +184,22 @@ def judged_setpoints(scenario) -> list[bool]:
     0.2 s of staying inside plus 0.8 s to get there.  Shorter ones (a moving reference, a set
     point every 20 ms) get no reach time and do not count for ``success``.
     """
-    sps = scenario.setpoints
+    judged = {i for i, _, _ in judged_windows(scenario)}
+    return [i in judged for i in range(len(scenario.setpoints))]
+
+
+def judged_windows(scenario) -> Iterator[tuple[int, Any, float]]:
+    """(index, set point, start of the next one or inf) of every judged set point
+    (:func:`judged_setpoints`), in one pass over the set points, which a generated reference
+    makes as they are read: no list of them is held."""
     need = REACH_HOLD + JUDGE_MIN - 1e-9  # a 1.0 s hold written as 1.0 s is judged
-    ends = [sp.t for sp in sps[1:]] + [scenario.duration]
-    return [end - sp.t >= need for sp, end in zip(sps, ends, strict=True)]
+    prev: tuple[int, Any] | None = None
+    for i, sp in enumerate(scenario.setpoints):
+        if prev is not None and sp.t - prev[1].t >= need:
+            yield prev[0], prev[1], sp.t
+        prev = (i, sp)
+    if prev is not None and scenario.duration - prev[1].t >= need:
+        yield prev[0], prev[1], math.inf
 
 
 def _reach_inside(sp, act) -> np.ndarray:
@@ -301,10 +313,11 @@ class PlantStats:
         self.scenario, self.problem = scenario, problem
         self.dtp = 1e-3
         self.hold = _hold_samples(self.dtp)
-        sps = scenario.setpoints
-        self._t = np.array([sp.t for sp in sps])
-        self._judged = judged_setpoints(scenario)
-        self._windows: dict[int, _ReachWindow] = {}
+        # the judged set points' windows (few), not the set points: a tracking run has
+        # a set point per step and none of them judged
+        self._judged = [_ReachWindow(sp, t_end) for _, sp, t_end in judged_windows(scenario)]
+        self._next = 0  # the first window that may still get samples
+        self._windows: dict[int, _ReachWindow] = {}  # the windows that got samples
         self.n = 0  # plant samples
         self.n_wheel = 0  # plant samples x wheels
         self.peak = dict.fromkeys(("bd_cmd", "bd_act", "motor", "resid"), -math.inf)
@@ -427,23 +440,20 @@ class PlantStats:
         self.n_outside_band += int((moving & (e_ang > TRACK_BAND)).sum())
 
     def _reach(self, tp, actual) -> None:
-        # windows (t_i, t_{i+1} + 1e-12] that hold samples of this period (usually one)
-        ts = self._t
-        if not ts.size:
-            return
-        first = int(np.searchsorted(ts, tp[0], side="left")) - 2
-        last = int(np.searchsorted(ts, tp[-1], side="left"))
-        for i in range(max(first, 0), min(last, ts.size)):
-            if not self._judged[i]:
-                continue
-            t_end = ts[i + 1] if i + 1 < ts.size else math.inf
-            lo = int(np.searchsorted(tp, ts[i], side="right"))
-            hi = int(np.searchsorted(tp, t_end + 1e-12, side="right"))
+        # judged windows (t_i, t_{i+1} + 1e-12] that hold samples of these (increasing)
+        # times: the ones that end before them are done for good
+        js = self._judged
+        while self._next < len(js) and js[self._next].t_end + 1e-12 < tp[0]:
+            self._next += 1
+        for j in range(self._next, len(js)):
+            w = js[j]
+            if not w.sp.t < tp[-1]:
+                break
+            lo = int(np.searchsorted(tp, w.sp.t, side="right"))
+            hi = int(np.searchsorted(tp, w.t_end + 1e-12, side="right"))
             if hi <= lo:
                 continue
-            w = self._windows.get(i)
-            if w is None:
-                w = self._windows[i] = _ReachWindow(self.scenario.setpoints[i], t_end)
+            self._windows[j] = w
             sl = slice(lo, hi)
             w.feed(_reach_inside(w.sp, actual[sl]), tp[sl], self.hold)
 
@@ -460,10 +470,9 @@ class PlantStats:
         """Reach times of the judged set points, in order (None: not reached)."""
         self.finish()
         out: list[float | None] = []
-        for i, ok in enumerate(self._judged):
-            if ok:
-                w = self._windows.get(i)
-                out.append(None if w is None else w.finish())
+        for j in range(len(self._judged)):
+            w = self._windows.get(j)
+            out.append(None if w is None else w.finish())
         return out
 
     def rms(self, key: str) -> float:

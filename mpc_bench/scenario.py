@@ -82,7 +82,7 @@ import math
 import os
 import re
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, NoReturn
@@ -96,6 +96,7 @@ __all__ = [
     "SCENARIO_DIR",
     "Scenario",
     "SetPoint",
+    "SetPoints",
     "joystick_random_setpoints",
     "list_scenarios",
     "person_walk_setpoints",
@@ -180,6 +181,149 @@ class SetPoint:
     theta: float  #: share of rotation [rad], in [-pi/2, pi/2]
 
 
+class _Walk:
+    """A ``person_walk`` reference by its definition: its set points are computed a block
+    at a time when asked for, element-wise exactly as :func:`person_walk_setpoints` computes
+    them over the whole run, so that a long tracking run holds none of them whole."""
+
+    def __init__(self, seed: int, duration: float, **kw: Any) -> None:
+        self.args: tuple[Any, ...] = (seed, duration, tuple(sorted(kw.items())))
+        sample_dt, t_start = kw["sample_dt"], kw["t_start"]
+        period_min, period_max = kw["period_min"], kw["period_max"]
+        if not (sample_dt > 0.0 and 0.0 < period_min <= period_max):
+            raise ScenarioError(
+                f"need sample_dt > 0 and 0 < period_min <= period_max, got {sample_dt!r}, "
+                f"{period_min!r}, {period_max!r}"
+            )
+        rho = kw["rho"]
+        self.rho = (float(rho), float(rho)) if isinstance(rho, int | float) else tuple(rho)
+        self.kw = kw
+        rng = np.random.default_rng(seed)
+        # draw order (docs of person_walk_setpoints): phi, theta, rho; (periods, phases, weights)
+        self.terms = []
+        for _ in range(3):
+            periods = rng.uniform(period_min, period_max, _WANDER_TERMS)
+            phases = rng.uniform(0.0, 2.0 * math.pi, _WANDER_TERMS)
+            weights = rng.uniform(0.5, 1.0, _WANDER_TERMS)
+            self.terms.append((periods, phases, weights / weights.sum()))
+        n = max(1, math.ceil((duration - t_start) / sample_dt))
+        # t_k < duration for a prefix of k (rounding of the ceil above); always the first
+        while n > 1 and self.time(n - 1) >= duration:
+            n -= 1
+        self.n = n
+
+    def time(self, k: int) -> float:
+        """t_k, as the whole-array form computes it: t_start + k * sample_dt."""
+        return self.kw["t_start"] + float(k) * self.kw["sample_dt"]
+
+    def index_at(self, t: float) -> int:
+        """The last k with t_k <= t (-1 if none)."""
+        if t < self.time(0):
+            return -1
+        k = min(self.n - 1, max(0, int((t - self.kw["t_start"]) / self.kw["sample_dt"])))
+        while k + 1 < self.n and self.time(k + 1) <= t:
+            k += 1
+        while k > 0 and self.time(k) > t:
+            k -= 1
+        return k
+
+    def block(self, start: int, stop: int) -> tuple[SetPoint, ...]:
+        kw = self.kw
+        s = np.arange(start, stop) * kw["sample_dt"]
+        t = kw["t_start"] + s
+
+        def wander(terms) -> np.ndarray:
+            w = np.zeros_like(s)
+            for c, T, psi in zip(terms[2], terms[0], terms[1], strict=True):
+                w += c * np.sin(2.0 * math.pi * s / T + psi)
+            return w
+
+        w_phi, w_theta, w_rho = (wander(terms) for terms in self.terms)
+        from .robot import wrap_angle
+
+        rho_lo, rho_hi = self.rho
+        phi = wrap_angle(kw["phi0"] + kw["phi_rate"] * s + kw["phi_wander"] * w_phi)
+        th = np.clip(kw["theta"] + kw["theta_wander"] * w_theta, -_HALF_PI, _HALF_PI)
+        r = np.maximum(0.0, 0.5 * (rho_lo + rho_hi) + 0.5 * (rho_hi - rho_lo) * w_rho)
+        return tuple(
+            SetPoint(float(a), float(b), float(c), float(d))
+            for a, b, c, d in zip(t, r, phi, th, strict=True)
+        )
+
+
+class SetPoints(Sequence[SetPoint]):
+    """The set points of a scenario: explicit ones, then optionally a generated ``person_walk``
+    reference (:class:`_Walk`) made a block of :data:`BLOCK` at a time as it is read (the
+    simulator reads them in order), so that a 10-minute tracking run, 30,000 set points, holds
+    one block of them.  Reads like the tuple of every set point (equal to it, too)."""
+
+    BLOCK = 1024
+
+    def __init__(self, explicit: Sequence[SetPoint], walk: _Walk | None = None) -> None:
+        self.explicit = tuple(explicit)
+        self.walk = walk
+        self._cache: tuple[int, tuple[SetPoint, ...]] = (-1, ())
+
+    def __len__(self) -> int:
+        return len(self.explicit) + (self.walk.n if self.walk is not None else 0)
+
+    def _generated(self, k: int) -> SetPoint:
+        assert self.walk is not None
+        b = k // self.BLOCK
+        if self._cache[0] != b:
+            start = b * self.BLOCK
+            self._cache = (b, self.walk.block(start, min(start + self.BLOCK, self.walk.n)))
+        return self._cache[1][k - b * self.BLOCK]
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return tuple(self[j] for j in range(*i.indices(len(self))))
+        n = len(self)
+        i = int(i)
+        if i < 0:
+            i += n
+        if not 0 <= i < n:
+            raise IndexError(f"set point {i} of {n}")
+        m = len(self.explicit)
+        return self.explicit[i] if i < m else self._generated(i - m)
+
+    def __iter__(self) -> Iterator[SetPoint]:
+        yield from self.explicit
+        if self.walk is not None:
+            for start in range(0, self.walk.n, self.BLOCK):
+                yield from self.walk.block(start, min(start + self.BLOCK, self.walk.n))
+
+    def index_at(self, t: float) -> int:
+        """The index of the last set point with ``sp.t <= t`` (-1 before the first)."""
+        m = len(self.explicit)
+        if self.walk is not None:
+            k = self.walk.index_at(t)
+            if k >= 0:
+                return m + k
+        return bisect.bisect_right(self.explicit, t, key=lambda sp: sp.t) - 1
+
+    def __eq__(self, other: object) -> bool:
+        if isinstance(other, SetPoints) and other.walk is not None and self.walk is not None:
+            return self.explicit == other.explicit and self.walk.args == other.walk.args
+        if isinstance(other, Sequence):
+            return len(self) == len(other) and all(a == b for a, b in zip(self, other, strict=True))
+        return NotImplemented
+
+    def __hash__(self) -> int:
+        return hash((self.explicit, None if self.walk is None else self.walk.args))
+
+    def __repr__(self) -> str:
+        return (
+            f"SetPoints({len(self.explicit)} explicit, {len(self) - len(self.explicit)} generated)"
+        )
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"explicit": self.explicit, "walk": self.walk}  # not the cached block
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(state["explicit"], state["walk"])  # type: ignore[misc]
+
+
 @dataclass(frozen=True)
 class Scenario:
     """A validated scenario: robot, run length, speed limit, initial state and set points."""
@@ -191,7 +335,9 @@ class Scenario:
     x_max: float  #: ICM speed limit [rad/s], eq. (21)-(22)
     seed: int  #: seed of the generated set points (and of anything random in the run)
     initial: tuple[float, float, float]  #: initial (rho [m/s], phi [rad], theta [rad])
-    setpoints: tuple[SetPoint, ...]  #: explicit and generated, strictly increasing in t
+    #: explicit and generated, strictly increasing in t (a tuple, or :class:`SetPoints`
+    #: for a generated moving reference, read a block at a time)
+    setpoints: Sequence[SetPoint]
     path: str | None = None  #: absolute path of the file it was read from, if any
     #: the validated ``[generator]`` table the set points after the first ``n_explicit`` came
     #: from (None: every set point explicit); records store it instead of the generated set
@@ -204,7 +350,7 @@ class Scenario:
 
         Before the first set point the initial state is returned as a set point at ``t = 0``.
         """
-        i = bisect.bisect_right(self.setpoints, t, key=lambda sp: sp.t)
+        i = setpoint_index(self.setpoints, t) + 1
         if i == 0:
             return SetPoint(0.0, *self.initial)
         return self.setpoints[i - 1]
@@ -248,6 +394,13 @@ class Scenario:
             out["generator"] = dict(self.generator)
         out["path"] = self.path
         return out
+
+
+def setpoint_index(setpoints: Sequence[SetPoint], t: float) -> int:
+    """Index of the last set point with ``sp.t <= t`` (-1 before the first)."""
+    if isinstance(setpoints, SetPoints):
+        return setpoints.index_at(t)
+    return bisect.bisect_right(setpoints, t, key=lambda sp: sp.t) - 1
 
 
 # --------------------------------------------------------------------------------------------
@@ -401,11 +554,15 @@ def parse_scenario(
                 )
             explicit.append(SetPoint(t, rho, phi, theta))
 
-    generated: tuple[SetPoint, ...] = ()
+    generated: tuple[SetPoint, ...] | _Walk = ()
     if "generator" in data:
         generated = _parse_generator(data["generator"], v, robot, duration, seed, explicit)
 
-    setpoints = tuple(explicit) + generated
+    setpoints: Sequence[SetPoint] = (
+        SetPoints(explicit, generated)
+        if isinstance(generated, _Walk)
+        else tuple(explicit) + generated
+    )
     if not setpoints:
         raise ScenarioError(
             f"{source}: no set points; add at least one [[setpoints]] table or a [generator]"
@@ -432,7 +589,7 @@ def _parse_generator(
     duration: float,
     seed: int,
     explicit: list[SetPoint],
-) -> tuple[SetPoint, ...]:
+) -> tuple[SetPoint, ...] | _Walk:
     g = v.table(raw, "generator")
     kind_raw = g.get("kind")
     # keys of the named kind; without a valid kind, any kind's keys (the kind error follows)
@@ -531,8 +688,9 @@ def _parse_person_walk(
     duration: float,
     seed: int,
     explicit: list[SetPoint],
-) -> tuple[SetPoint, ...]:
-    """The keys of ``kind = "person_walk"`` (docs/scenarios.md), validated; its set points."""
+) -> _Walk:
+    """The keys of ``kind = "person_walk"`` (docs/scenarios.md), validated; its set points
+    (made lazily, :class:`SetPoints`)."""
     sample_dt = v.number(g.get("sample_dt", 0.02), "generator.sample_dt", lo=0.0, lo_open=True)
     rho = _generator_rho(g, v)
     t_start = _generator_start(g, v, duration, explicit)
@@ -559,7 +717,7 @@ def _parse_person_walk(
             f"generator.period_max = {period_max!r} is below generator.period_min = "
             f"{period_min!r}; use period_max >= period_min"
         )
-    return person_walk_setpoints(
+    return _Walk(
         seed,
         duration,
         sample_dt=sample_dt,

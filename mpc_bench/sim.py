@@ -31,7 +31,6 @@ A run is deterministic: nothing here depends on wall time except the recorded ti
 
 from __future__ import annotations
 
-import bisect
 import math
 import tempfile
 from collections.abc import Iterator
@@ -43,6 +42,7 @@ import numpy as np
 from .metrics import PlantStats, StepStats
 from .problem import POLE_BAND, RHO_HOLD
 from .robot import twist_to_spherical, wrap_angle
+from .scenario import setpoint_index
 
 #: steering position gain of the wheel-module servo [1/s]
 STEER_GAIN = 30.0
@@ -476,7 +476,7 @@ class ClosedLoop:
 
 def _active_setpoint(sc, t):
     """(index, set point) active at t; index -1 before the first (the initial state holds)."""
-    i = bisect.bisect_right(sc.setpoints, t + 1e-12, key=lambda sp: sp.t) - 1
+    i = setpoint_index(sc.setpoints, t + 1e-12)  # a generated reference: made as it is read
     return i, (sc.setpoints[i] if i >= 0 else sc.setpoint_at(t))
 
 
