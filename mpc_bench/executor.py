@@ -28,7 +28,7 @@ import math
 import os
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 from .errors import ConfigError
@@ -82,6 +82,10 @@ class CellTask:
     controller: str
     config: str
     overrides: dict[str, Any]
+    #: the cell's folder, when the worker shares the client's file system (a local executor
+    #: writing to a store): trace.csv is then streamed to a temporary file there instead of
+    #: coming back as bytes (``CellResult.spooled``)
+    spool_dir: str | None = None
 
 
 @dataclass(frozen=True)
@@ -93,21 +97,47 @@ class CellResult:
     error: str
     elapsed_s: float
     files: dict[str, bytes] | None  #: the cell's files (None when it failed)
+    #: files written to temporary files in ``CellTask.spool_dir``: name -> temporary path,
+    #: for the client to rename into place (``ResultsStore.write_cell``)
+    spooled: dict[str, str] = field(default_factory=dict)
 
 
 def execute(task: CellTask) -> CellResult:
-    """Run one cell and render its files; never raises (a failure is a failed result)."""
+    """Run one cell and render its files; never raises (a failure is a failed result).
+
+    The files come back as bytes (what crosses a process or a Dask connection), except
+    trace.csv when the task has a ``spool_dir``: it is streamed there a chunk at a time, so
+    that no process holds a long run's trace whole (15 MB for 30,000 steps)."""
     t = time.perf_counter()
     _test_kill(task.name)
+    spooled: dict[str, str] = {}
     try:
-        from .run import run_cell, run_files
+        from pathlib import Path
+
+        from . import io
+        from .results import TRACE_CSV
+        from .run import run_cell, run_files, trace_csv_chunks
 
         outcome = run_cell(task.source, task.controller, task.overrides, config_name=task.config)
-        files = run_files(outcome)
-        return CellResult(task.name, "ok", "", time.perf_counter() - t, files)
+        if task.spool_dir is None:
+            files = run_files(outcome)
+        else:
+            tmp = io.spool_chunks(Path(task.spool_dir) / TRACE_CSV, trace_csv_chunks(outcome))
+            spooled[TRACE_CSV] = str(tmp)
+            files = {RUN_JSON: io.json_bytes(outcome.record.to_dict())}
+        return CellResult(task.name, "ok", "", time.perf_counter() - t, files, spooled)
     except Exception as exc:  # the library raises; the runner records and goes on
+        _discard(spooled)
         msg = " ".join(f"{type(exc).__name__}: {exc}".split())
         return CellResult(task.name, "failed", msg, time.perf_counter() - t, None)
+
+
+def _discard(spooled: dict[str, str]) -> None:
+    for tmp in spooled.values():
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
 
 
 def _test_kill(name: str) -> None:
@@ -173,6 +203,9 @@ class Executor(Protocol):
 
 class LocalExecutor:
     """Cells in ``jobs`` local worker processes (module docstring)."""
+
+    #: the workers write to the client's file system (``CellTask.spool_dir``)
+    shares_files = True
 
     def __init__(self, jobs: int):
         self.jobs = jobs
@@ -291,6 +324,9 @@ _DIED = (
 class DaskExecutor:
     """Cells as tasks on a Dask cluster (module docstring)."""
 
+    #: a Dask worker may run on another machine: its files come back as bytes
+    shares_files = False
+
     def __init__(self, address: str, jobs: int | None = None):
         try:
             import dask.distributed  # noqa: F401
@@ -383,15 +419,20 @@ def run_cells(
         c.status, c.error, c.elapsed_s = res.status, res.error, res.elapsed_s
         if res.status == "ok" and res.files is not None:
             if store is None:
+                _discard(res.spooled)
                 c.record = RunRecord.from_dict(json.loads(res.files[RUN_JSON]), c.name)
             else:
                 try:
-                    store.write_cell(c.name, res.files)
+                    store.write_cell(c.name, res.files, res.spooled)
                 except OSError as exc:
                     c.status, c.error = "failed", f"cannot write {store.cell_dir(c.name)}: {exc}"
+        else:
+            _discard(res.spooled)
         sink.cell_done(c)
 
     tasks = [c.task() for c in pending]
+    if store is not None and getattr(executor, "shares_files", False):
+        tasks = [replace(t, spool_dir=str(store.cell_dir(t.name))) for t in tasks]
     try:
         interrupted = executor.run(tasks, done, _Offset(sink, n_before, len(cells)))
     except KeyboardInterrupt:

@@ -48,6 +48,20 @@ def atomic_write_chunks(path, chunks: Iterable[bytes]) -> Path:
     """Write ``chunks`` one after the other to ``path`` atomically (a stream never held
     whole in memory)."""
     path = Path(path)
+    tmp = spool_chunks(path, chunks)
+    try:
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def spool_chunks(path, chunks: Iterable[bytes]) -> Path:
+    """The first half of :func:`atomic_write_chunks`: ``chunks`` written to a new temporary
+    file beside ``path`` (so that ``os.replace`` onto ``path`` is atomic), whose path is
+    returned; nothing is left behind on an error."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
@@ -55,12 +69,11 @@ def atomic_write_chunks(path, chunks: Iterable[bytes]) -> Path:
             for data in chunks:
                 f.write(data)
         os.chmod(tmp, 0o644)  # mkstemp creates 0600; results are for everyone to read
-        os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
-    return path
+    return Path(tmp)
 
 
 def ensure_out_dir(path, what: str = "--out") -> Path:

@@ -731,7 +731,7 @@ def _closed_loop_metrics(trace, scenario, problem: Problem, steer_rate_max) -> d
             b = trace.step_block(start, stop)
             return b["target"], b["actual_end"]
 
-        lag, lag_rms = tracking_lag_streamed(read, trace.n_steps, dt)
+        lag, lag_rms = tracking_lag_streamed(read, trace.n_steps, dt, chunk=trace.chunk)
     else:
         statuses = trace.status
         diverged = statuses.count("diverged")

@@ -16,6 +16,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 from collections import defaultdict
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -77,9 +78,25 @@ class StepData:
 
 
 # ----------------------------------------------------------------------------- cell files
-def write_cell_files(cell_dir: Path, files: Mapping[str, bytes]) -> Path:
-    """Write a cell's files atomically, ``run.json`` last (it marks the cell as finished)."""
+def write_cell_files(
+    cell_dir: Path, files: Mapping[str, bytes], spooled: Mapping[str, str] | None = None
+) -> Path:
+    """Write a cell's files atomically, ``run.json`` last (it marks the cell as finished).
+
+    ``spooled`` names files a local worker already wrote to temporary files in ``cell_dir``
+    (:func:`mpc_bench.io.spool_chunks`): they are renamed into place (atomically), first."""
     cell_dir = Path(cell_dir)
+    spooled = dict(spooled or {})
+    try:
+        for name in sorted(spooled):
+            tmp = Path(spooled.pop(name))
+            if tmp.parent.resolve() != cell_dir.resolve():
+                tmp.unlink(missing_ok=True)
+                raise OSError(f"spooled {name} at {tmp} is not in {cell_dir}")
+            os.replace(tmp, cell_dir / name)
+    finally:
+        for tmp_name in spooled.values():  # not moved (an error above): leave nothing behind
+            Path(tmp_name).unlink(missing_ok=True)
     for name in sorted(files, key=lambda n: n == RUN_JSON):
         io.atomic_write_bytes(cell_dir / name, files[name])
     return cell_dir
@@ -178,8 +195,10 @@ class ResultsStore:
     def cell_dir(self, name: str) -> Path:
         return self.runs / name
 
-    def write_cell(self, name: str, files: Mapping[str, bytes]) -> Path:
-        return write_cell_files(self.cell_dir(name), files)
+    def write_cell(
+        self, name: str, files: Mapping[str, bytes], spooled: Mapping[str, str] | None = None
+    ) -> Path:
+        return write_cell_files(self.cell_dir(name), files, spooled)
 
     def finished(
         self,

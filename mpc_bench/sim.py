@@ -122,7 +122,7 @@ class StepSpill:
             c += w
         return out
 
-    def blocks(self, size: int = CHUNK) -> Iterator[dict[str, np.ndarray]]:
+    def blocks(self, size: int) -> Iterator[dict[str, np.ndarray]]:
         """Every row, ``size`` at a time, in order."""
         for start in range(0, self.rows, size):
             yield self.read(start, start + size)
@@ -191,6 +191,7 @@ class Trace:
     n_steps: int = 0  #: control steps S of the run
     dt: float = math.nan  #: control period [s] (t[k] = k·dt)
     plan_len: int = 0  #: horizon N of the plans (0: the controller does not plan)
+    chunk: int = CHUNK  #: rows of the ring of a streamed run, and of its blocks read back
     #: False for a streamed run: the per-step arrays of :data:`CHUNKED` are then empty and
     #: their rows live in ``spill`` (on disk)
     steps_kept: bool = True
@@ -228,8 +229,10 @@ class Trace:
         assert self.spill is not None
         return self.spill.read(start, stop)
 
-    def step_blocks(self, size: int = CHUNK) -> Iterator[dict[str, np.ndarray]]:
-        """Every step's :data:`CHUNKED` arrays, ``size`` rows at a time, in order."""
+    def step_blocks(self, size: int | None = None) -> Iterator[dict[str, np.ndarray]]:
+        """Every step's :data:`CHUNKED` arrays, ``size`` (default ``chunk``) rows at a
+        time, in order."""
+        size = size or self.chunk
         for start in range(0, self.n_steps, size):
             yield self.step_block(start, start + size)
 
@@ -238,7 +241,7 @@ class Trace:
         ``x0`` (g, 4), ``xdot_d`` (g, 2), ``status`` (g status names); nan plans where the
         controller returned none."""
         if self.plan_spill is not None:
-            for b in self.plan_spill.blocks():
+            for b in self.plan_spill.blocks(self.chunk):
                 names = [self.status_names[int(c)] for c in b["status_code"]]
                 yield {**b, "step": b["step"].astype(int), "status": names}
             return
@@ -348,6 +351,7 @@ class ClosedLoop:
         tr.steps_kept = keep_steps
         tr.stats = stats
         tr.dt = T
+        tr.chunk = C
         sstats = tr.step_stats = StepStats(controller.eval_problem, S)
         # a streamed run's planned steps (PLAN_FIELDS rows), spilled with each chunk
         plan_rows: list[tuple[Any, ...]] | None = None
