@@ -7,6 +7,7 @@ import csv
 import io
 from dataclasses import fields
 
+import numpy as np
 import pytest
 from conftest import short_scenario
 
@@ -66,3 +67,111 @@ def test_long_streamed_run_trace_has_every_row(monkeypatch, chunk):
     assert t == pytest.approx([k * 0.02 for k in range(S)])
     # every row carries its step's values, not a stale ring row: as the in-memory run's
     assert rows == _rows(run_files(run_cell(sc, "pf", keep_steps=True))[TRACE_CSV])
+
+
+def test_streamed_lag_and_time_metrics_are_the_whole_array_ones():
+    from mpc_bench import metrics
+
+    rng = np.random.default_rng(3)
+    S = 730
+    ref = np.column_stack([np.full(S, 0.3), rng.uniform(-3, 3, S), rng.uniform(-1.5, 1.5, S)])
+    resp = np.roll(ref, 17, axis=0) + rng.normal(0, 0.01, (S, 3))
+    resp[100:140, 0] = 0.0  # standing still: angles undefined (nan errors)
+    want = metrics.tracking_lag(ref, resp, 0.02)
+    for chunk in (1, 64, 1000):  # chunks shorter and longer than the 100-step lag window
+        got = metrics.tracking_lag_streamed(
+            lambda a, b: (ref[a:b], resp[a:b]), S, 0.02, chunk=chunk
+        )
+        assert got == want
+    wall, cpu, solver = (rng.exponential(1e-3, S) for _ in range(3))
+    wall[::50] = np.nan
+    solver[::7] = np.nan
+    wall[5] = 0.05  # a miss
+
+    def blocks():
+        for a in range(0, S, 64):
+            yield {"wall_time_s": wall[a : a + 64], "cpu_time_s": cpu[a : a + 64],
+                   "solver_time_s": solver[a : a + 64]}  # fmt: skip
+
+    assert metrics.time_metrics_streamed(blocks, S, 0.02) == metrics.time_metrics(
+        wall, cpu, solver, 0.02
+    )
+
+
+def test_generated_setpoints_are_made_lazily_and_equal_the_whole_run(monkeypatch):
+    import bisect
+    import pickle
+
+    from mpc_bench.scenario import SetPoints, person_walk_setpoints
+
+    monkeypatch.setattr(SetPoints, "BLOCK", 64)  # 1000 set points: blocks and a partial one
+    sc = load_scenario("track_person_walk")
+    sps = sc.setpoints
+    assert isinstance(sps, SetPoints) and sps.walk is not None
+    seed, duration, kw = sps.walk.args
+    whole = person_walk_setpoints(seed, duration, **dict(kw))
+    assert len(sps) == len(whole) and tuple(sps) == whole and sps == whole
+    assert [sps[i] for i in (0, 63, 64, 999, -1)] == [whole[i] for i in (0, 63, 64, 999, -1)]
+    for t in (-1.0, 0.0, 0.01, 0.02, 0.02 + 1e-12, 7.77, whole[-1].t, duration + 5.0):
+        assert sps.index_at(t) == bisect.bisect_right(whole, t, key=lambda sp: sp.t) - 1
+    again = pickle.loads(pickle.dumps(sc))  # a bench cell sends its scenario to a worker
+    assert again == sc and tuple(again.setpoints) == whole
+
+
+def test_a_local_worker_spools_the_trace_into_the_cell_folder(tmp_path):
+    from mpc_bench.executor import CellTask, execute
+    from mpc_bench.results import ResultsStore
+
+    sc = load_scenario("track_person_walk").truncated(1.0)
+    store = ResultsStore(tmp_path)
+    task = CellTask("c", sc, "pf", "default", {}, spool_dir=str(store.cell_dir("c")))
+    res = execute(task)
+    assert res.status == "ok" and res.files is not None and TRACE_CSV not in res.files
+    store.write_cell("c", res.files, res.spooled)
+    assert sorted(p.name for p in store.cell_dir("c").iterdir()) == [RUN_JSON, TRACE_CSV]
+    want = run_files(run_cell(sc, "pf"))
+    assert _rows((store.cell_dir("c") / TRACE_CSV).read_bytes()) == _rows(want[TRACE_CSV])
+
+
+@pytest.mark.slow
+def test_memory_of_a_streamed_run_does_not_grow_with_its_length(monkeypatch, tmp_path):
+    """tracemalloc peak of a tracking run and write_run, 200 against 800 steps of pf, with
+    small chunks so that both lengths span many of them.  Before the streaming, the longer
+    run peaked ~60 KiB higher (the set points, ~15 floats per step); now within 16 KiB.
+
+    CPython keeps up to 2000 freed tuples of each size for reuse; the plant loop adds one
+    a step until that cap (tuples built from generators), which tracemalloc counts as
+    live.  A longer run is done first, without tracing and with the collector (which would
+    empty those free lists) off, so that both measured runs start with them full."""
+    import gc
+    import tracemalloc
+
+    from mpc_bench import run as run_mod
+    from mpc_bench.scenario import SetPoints
+
+    monkeypatch.setattr(sim, "CHUNK", 25)
+    monkeypatch.setattr(run_mod, "TRACE_CHUNK", 50)
+    monkeypatch.setattr(SetPoints, "BLOCK", 64)
+    base = load_scenario("track_person_walk")
+    text = open(base.path, encoding="utf-8").read()
+
+    def peak(duration: float, traced: bool = True) -> int:
+        path = tmp_path / f"walk_{duration:g}.toml"
+        path.write_text(text.replace("duration = 20.0", f"duration = {duration}"))
+        sc = load_scenario(path)
+        if traced:
+            tracemalloc.start()
+        try:
+            write_run(run_cell(sc, "pf"), tmp_path / "out")
+            return tracemalloc.get_traced_memory()[1] if traced else 0
+        finally:
+            tracemalloc.stop()
+
+    gc.collect()
+    gc.disable()
+    try:
+        peak(44.0, traced=False)  # 2200 steps: fills the tuple free lists
+        short, long = peak(4.0), peak(16.0)
+    finally:
+        gc.enable()
+    assert long - short < 16 * 1024, (short, long)
