@@ -34,6 +34,7 @@ Definitions (README, "Metrics"):
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -41,6 +42,7 @@ import numpy as np
 
 from .problem import POLE_BAND, RHO_HOLD, Problem
 from .records import GapSummary, RunMetrics
+from .reductions import PairwiseSum, percentiles
 from .robot import wrap_angle
 
 REACH_TOL = 0.05  #: [rad]
@@ -123,6 +125,57 @@ def time_metrics(wall, cpu, solver, budget_s: float) -> dict[str, Any]:
     }
 
 
+def time_metrics_streamed(
+    blocks: Callable[[], Iterable[dict[str, np.ndarray]]], n: int, budget_s: float
+) -> dict[str, Any]:
+    """:func:`time_metrics` of the ``n`` steps that ``blocks()`` yields a chunk at a time
+    (``wall_time_s``, ``cpu_time_s``, ``solver_time_s``), without holding the columns:
+    counts, maxima and numpy's own sum as running reductions, the percentiles by exact
+    selection over a few passes (:func:`mpc_bench.reductions.percentiles`)."""
+    cols = {"wall": "wall_time_s", "cpu": "cpu_time_s", "solver": "solver_time_s"}
+
+    def column(key: str) -> Callable[[], Iterator[np.ndarray]]:
+        if key == "overhead":
+            return lambda: (b["wall_time_s"] - b["solver_time_s"] for b in blocks())
+        return lambda: (b[cols[key]] for b in blocks())
+
+    finite = dict.fromkeys(("wall", "cpu", "solver", "overhead"), 0)
+    misses = by_cpu = 0
+    wall_max, wall_n = -math.inf, 0
+    wall_sum = PairwiseSum(n)  # np.nanmean: the sum over every step, nan counted as 0
+    for b in blocks():
+        wall, cpu, solver = b["wall_time_s"], b["cpu_time_s"], b["solver_time_s"]
+        for key, x in (("wall", wall), ("cpu", cpu), ("solver", solver)):
+            finite[key] += int(np.isfinite(x).sum())
+        finite["overhead"] += int(np.isfinite(wall - solver).sum())
+        over = wall > budget_s
+        misses += int(over.sum())
+        by_cpu += int((over & (cpu > budget_s)).sum())
+        seen = ~np.isnan(wall)
+        wall_n += int(seen.sum())
+        if seen.any():
+            wall_max = max(wall_max, float(wall[seen].max()))
+        wall_sum.add(np.where(seen, wall, 0.0))
+    wall_p = percentiles(column("wall"), (50, 95, 99), finite["wall"])
+    cpu_p = percentiles(column("cpu"), (50, 99), finite["cpu"])
+    any_finite = finite["wall"] > 0
+    return {
+        "time_p50_s": wall_p[0],
+        "time_p95_s": wall_p[1],
+        "time_p99_s": wall_p[2],
+        "time_max_s": wall_max if any_finite else math.nan,
+        "time_mean_s": wall_sum.value / wall_n if any_finite else math.nan,
+        "cpu_time_p50_s": cpu_p[0],
+        "cpu_time_p99_s": cpu_p[1],
+        "solver_time_p50_s": percentiles(column("solver"), (50,), finite["solver"])[0],
+        "wrapper_overhead_p50_s": percentiles(column("overhead"), (50,), finite["overhead"])[0],
+        "deadline_misses": misses,
+        "deadline_misses_cpu": by_cpu,
+        "deadline_misses_preempted": misses - by_cpu,
+        "budget_s": budget_s,
+    }
+
+
 def judged_setpoints(scenario) -> list[bool]:
     """Whether each set point is held long enough to be judged as reached (module doc).
 
@@ -131,10 +184,22 @@ def judged_setpoints(scenario) -> list[bool]:
     0.2 s of staying inside plus 0.8 s to get there.  Shorter ones (a moving reference, a set
     point every 20 ms) get no reach time and do not count for ``success``.
     """
-    sps = scenario.setpoints
+    judged = {i for i, _, _ in judged_windows(scenario)}
+    return [i in judged for i in range(len(scenario.setpoints))]
+
+
+def judged_windows(scenario) -> Iterator[tuple[int, Any, float]]:
+    """(index, set point, start of the next one or inf) of every judged set point
+    (:func:`judged_setpoints`), in one pass over the set points, which a generated reference
+    makes as they are read: no list of them is held."""
     need = REACH_HOLD + JUDGE_MIN - 1e-9  # a 1.0 s hold written as 1.0 s is judged
-    ends = [sp.t for sp in sps[1:]] + [scenario.duration]
-    return [end - sp.t >= need for sp, end in zip(sps, ends, strict=True)]
+    prev: tuple[int, Any] | None = None
+    for i, sp in enumerate(scenario.setpoints):
+        if prev is not None and sp.t - prev[1].t >= need:
+            yield prev[0], prev[1], sp.t
+        prev = (i, sp)
+    if prev is not None and scenario.duration - prev[1].t >= need:
+        yield prev[0], prev[1], math.inf
 
 
 def _reach_inside(sp, act) -> np.ndarray:
@@ -250,10 +315,11 @@ class PlantStats:
         self.steer_rate_max = float(steer_rate_max)
         self.dtp = 1e-3
         self.hold = _hold_samples(self.dtp)
-        sps = scenario.setpoints
-        self._t = np.array([sp.t for sp in sps])
-        self._judged = judged_setpoints(scenario)
-        self._windows: dict[int, _ReachWindow] = {}
+        # the judged set points' windows (few), not the set points: a tracking run has
+        # a set point per step and none of them judged
+        self._judged = [_ReachWindow(sp, t_end) for _, sp, t_end in judged_windows(scenario)]
+        self._next = 0  # the first window that may still get samples
+        self._windows: dict[int, _ReachWindow] = {}  # the windows that got samples
         self.n = 0  # plant samples
         self.n_wheel = 0  # plant samples x wheels
         self.peak = dict.fromkeys(("bd_cmd", "bd_act", "motor", "resid"), -math.inf)
@@ -381,23 +447,20 @@ class PlantStats:
         self.n_outside_band += int((moving & (e_ang > TRACK_BAND)).sum())
 
     def _reach(self, tp, actual) -> None:
-        # windows (t_i, t_{i+1} + 1e-12] that hold samples of this period (usually one)
-        ts = self._t
-        if not ts.size:
-            return
-        first = int(np.searchsorted(ts, tp[0], side="left")) - 2
-        last = int(np.searchsorted(ts, tp[-1], side="left"))
-        for i in range(max(first, 0), min(last, ts.size)):
-            if not self._judged[i]:
-                continue
-            t_end = ts[i + 1] if i + 1 < ts.size else math.inf
-            lo = int(np.searchsorted(tp, ts[i], side="right"))
-            hi = int(np.searchsorted(tp, t_end + 1e-12, side="right"))
+        # judged windows (t_i, t_{i+1} + 1e-12] that hold samples of these (increasing)
+        # times: the ones that end before them are done for good
+        js = self._judged
+        while self._next < len(js) and js[self._next].t_end + 1e-12 < tp[0]:
+            self._next += 1
+        for j in range(self._next, len(js)):
+            w = js[j]
+            if not w.sp.t < tp[-1]:
+                break
+            lo = int(np.searchsorted(tp, w.sp.t, side="right"))
+            hi = int(np.searchsorted(tp, w.t_end + 1e-12, side="right"))
             if hi <= lo:
                 continue
-            w = self._windows.get(i)
-            if w is None:
-                w = self._windows[i] = _ReachWindow(self.scenario.setpoints[i], t_end)
+            self._windows[j] = w
             sl = slice(lo, hi)
             w.feed(_reach_inside(w.sp, actual[sl]), tp[sl], self.hold)
 
@@ -414,10 +477,9 @@ class PlantStats:
         """Reach times of the judged set points, in order (None: not reached)."""
         self.finish()
         out: list[float | None] = []
-        for i, ok in enumerate(self._judged):
-            if ok:
-                w = self._windows.get(i)
-                out.append(None if w is None else w.finish())
+        for j in range(len(self._judged)):
+            w = self._windows.get(j)
+            out.append(None if w is None else w.finish())
         return out
 
     def rms(self, key: str) -> float:
@@ -451,41 +513,52 @@ class StepStats:
     """Reductions of the per-step arrays, fed a chunk at a time (:data:`CHUNKED` rows), for
     the closed-loop metrics a streamed run can no longer compute from whole arrays.
 
-    The realised stage costs and squared input changes are element-wise per step, so they
-    are kept (S floats each) and summed once at the end exactly as
-    :func:`mpc_bench.metrics.closed_loop_metrics` sums the whole arrays: the numbers do not
-    depend on the chunk size.  Sign changes and finiteness are exact running counts."""
+    The realised stage costs and squared input changes are element-wise per step; their sums
+    are numpy's pairwise sums over the whole run, reproduced as the chunks come
+    (:class:`mpc_bench.reductions.PairwiseSum`), so that the numbers are those of one
+    ``np.sum`` over whole arrays and do not depend on the chunk size.  Sign changes, status
+    counts and the sums of iterations and evaluations (integers) are exact running counts."""
 
-    def __init__(self, problem, *, steer_rate_max: float = math.inf) -> None:
+    def __init__(self, problem, n_steps: int, *, steer_rate_max: float = math.inf) -> None:
         self.problem = problem
         self.steer_rate_max = float(steer_rate_max)
         #: control steps whose peak commanded steering rate exceeds β̇_max
         self.steps_over_limit = 0
-        self._stage: list[np.ndarray] = []
-        self._du_sq: list[np.ndarray] = []
+        #: the plans' violation of the limits (docs/constraints.md)
+        self.violation = ViolationStats()
+        self._stage = PairwiseSum(n_steps)
+        self._du_sq = PairwiseSum(max(n_steps - 1, 0))
         self._u_last: np.ndarray | None = None
         self._sign_last: list[int] = [0, 0]  # last sign beyond the deadband (0: none yet)
         self.sign_changes = [0, 0]  #: of x0's φ̇ and θ̇
         self.u_finite = True
+        self.steps = 0
+        self.iterations = 0  #: sum over the steps
+        #: [sum, count] of the finite evaluation counts (``np.mean`` of the finite ones)
+        self.evaluations = {"evaluations": [0.0, 0], "cost_evaluations": [0.0, 0]}
+        self.status_codes: dict[int, int] = {}  #: steps per ``Trace.status_code``
 
     def add(self, block: dict[str, np.ndarray]) -> None:
         u, x0, xdot_d = block["u"], block["x0"], block["xdot_d"]
         cfg = self.problem.cfg
+        self.steps += u.shape[0]
         # a diverged run has huge values by design: its metrics say so (inf), without warnings
         with np.errstate(over="ignore", invalid="ignore"):
             ev = x0[:, 2:] - xdot_d
-            self._stage.append(
+            self._stage.add(
                 0.5 * cfg.r * (u**2).sum(1)
                 + 0.5 * (cfg.q33 * ev[:, 0] ** 2 + cfg.q44 * ev[:, 1] ** 2)
                 + self.problem.potential(x0[:, :2], "smoothed")
             )
             uu = u if self._u_last is None else np.vstack([self._u_last, u])
             du = np.diff(uu, axis=0)
-            self._du_sq.append((du**2).sum(1))
-        self._u_last = u[-1:].copy()
+            self._du_sq.add((du**2).sum(1))
+        if u.shape[0]:
+            self._u_last = u[-1:].copy()
         self.u_finite = self.u_finite and bool(np.isfinite(u).all())
         if "steer_peak_cmd" in block:
             self.steps_over_limit += int((block["steer_peak_cmd"] > self.steer_rate_max).sum())
+        self.violation.add(block)
         for j in range(2):
             v = x0[:, 2 + j]
             sg = np.where(v > DEADBAND, 1, np.where(v < -DEADBAND, -1, 0))
@@ -495,14 +568,34 @@ class StepStats:
             self.sign_changes[j] += int((sg[1:] != sg[:-1]).sum())
             self.sign_changes[j] += int(self._sign_last[j] != 0 and sg[0] != self._sign_last[j])
             self._sign_last[j] = int(sg[-1])
+        if "iterations" in block:
+            self.iterations += int(block["iterations"].sum())
+        for key, acc in self.evaluations.items():
+            if key in block:
+                x = np.asarray(block[key], dtype=float)
+                x = x[np.isfinite(x)]
+                # integer counts: their float sum is exact in any order, as numpy's is
+                acc[0] += float(x.sum())
+                acc[1] += int(x.size)
+        if "status_code" in block:
+            for c, m in zip(*np.unique(block["status_code"], return_counts=True), strict=True):
+                self.status_codes[int(c)] = self.status_codes.get(int(c), 0) + int(m)
 
-    def stage_cost(self) -> np.ndarray:
-        """(S,) realised smoothed stage cost of every step."""
-        return np.concatenate(self._stage) if self._stage else np.zeros(0)
+    def closed_loop_cost(self) -> float:
+        """Σ of the realised smoothed stage cost over the steps (``np.sum``)."""
+        return self._stage.value
 
-    def du_sq(self) -> np.ndarray:
-        """(S - 1,) squared norm of the input change between consecutive steps."""
-        return np.concatenate(self._du_sq) if self._du_sq else np.zeros(0)
+    def du_rms(self) -> float:
+        """RMS of the input change between consecutive steps (0 for a single step)."""
+        n = self._du_sq.n
+        return float(np.sqrt(self._du_sq.value / n)) if n else 0.0
+
+    def mean_evaluations(self, key: str) -> float:
+        total, n = self.evaluations[key]
+        return total / n if n else math.nan
+
+    def status_counts(self, names: list[str]) -> dict[str, int]:
+        return {names[c]: m for c, m in self.status_codes.items()}
 
 
 def angle_errors(ref: np.ndarray, resp: np.ndarray) -> np.ndarray:
@@ -535,6 +628,51 @@ def tracking_lag(
         if not e.size:
             continue
         rms = float(np.sqrt(np.mean(e * e)))
+        if rms < best_rms:
+            best, best_rms = L * dt, rms
+    return best, (best_rms if math.isfinite(best_rms) else math.nan)
+
+
+def tracking_lag_streamed(
+    read: Callable[[int, int], tuple[np.ndarray, np.ndarray]],
+    n: int,
+    dt: float,
+    max_lag: float = LAG_MAX,
+    chunk: int = 1000,
+) -> tuple[float, float]:
+    """:func:`tracking_lag` of ``n`` steps whose (ref, resp) rows ``start:stop`` come from
+    ``read``, a chunk (and the lag window after it) at a time.  Two passes: the finite errors
+    per lag are counted, then summed as numpy sums them over the whole array
+    (:class:`~mpc_bench.reductions.PairwiseSum`), so the result is :func:`tracking_lag`'s to
+    the bit."""
+    if n < 1:
+        return math.nan, math.nan
+    lags = min(round(max_lag / dt), n - 1) + 1
+
+    def each(feed: Callable[[int, np.ndarray], None]) -> None:
+        for start in range(0, n, chunk):
+            stop = min(start + chunk, n)
+            ref, resp = read(start, min(stop + lags - 1, n))
+            for L in range(lags):
+                hi = min(stop, n - L)  # steps k in [start, hi) have a response k + L
+                if hi <= start:
+                    continue
+                e = angle_errors(ref[: hi - start], resp[L : L + hi - start])
+                feed(L, e[np.isfinite(e)])
+
+    counts = [0] * lags
+
+    def count(L: int, e: np.ndarray) -> None:
+        counts[L] += e.size
+
+    each(count)
+    sums = [PairwiseSum(c) for c in counts]
+    each(lambda L, e: sums[L].add(e * e))
+    best, best_rms = math.nan, math.inf
+    for L in range(lags):
+        if not counts[L]:
+            continue
+        rms = float(np.sqrt(sums[L].value / counts[L]))
         if rms < best_rms:
             best, best_rms = L * dt, rms
     return best, (best_rms if math.isfinite(best_rms) else math.nan)
@@ -609,30 +747,44 @@ class _SetPointLike:
 def _closed_loop_metrics(trace, scenario, problem: Problem, steer_rate_max) -> dict[str, Any]:
     st = plant_stats(trace, scenario, problem, steer_rate_max=steer_rate_max).finish()
     rts = st.reach_times()
-    statuses = trace.status
-    diverged = statuses.count("diverged")
-    failed = statuses.count("failed")
-    # realised stage cost at each step (smoothed cost, docs/problem.md) and the input
-    # changes: reduced chunk by chunk by the simulator (a streamed run keeps no whole x0/u),
-    # else (another problem, a hand-made trace) from the whole arrays, the same way
+    # the per-step reductions: made chunk by chunk by the simulator (a streamed run keeps no
+    # whole step array), else (another problem, a hand-made trace) from the whole arrays,
+    # the same way
     ss = getattr(trace, "step_stats", None)
+    streamed = not getattr(trace, "steps_kept", True)
     if ss is None or ss.problem is not problem or ss.steer_rate_max != float(steer_rate_max):
-        ss = StepStats(problem, steer_rate_max=steer_rate_max)
+        ss = StepStats(problem, trace.u.shape[0], steer_rate_max=steer_rate_max)
         block = {"u": trace.u, "x0": trace.x0, "xdot_d": trace.xdot_d}
-        peak = getattr(trace, "steer_peak_cmd", None)
-        if peak is not None and len(peak) == len(trace.u):
-            block["steer_peak_cmd"] = peak
+        for key in ("steer_peak_cmd", *ViolationStats.COLUMNS):
+            col = getattr(trace, key, None)
+            if col is not None and len(col) == len(trace.u):
+                block[key] = col
         ss.add(block)
-    stage, du_sq = ss.stage_cost(), ss.du_sq()
+    if streamed:
+        counts = ss.status_counts(trace.status_names)
+        diverged, failed = counts.get("diverged", 0), counts.get("failed", 0)
+        evals = ss.mean_evaluations("evaluations")
+        cost_evals = ss.mean_evaluations("cost_evaluations")
+        dt = trace.dt
+
+        def read(start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
+            b = trace.step_block(start, stop)
+            return b["target"], b["actual_end"]
+
+        lag, lag_rms = tracking_lag_streamed(read, trace.n_steps, dt, chunk=trace.chunk)
+    else:
+        statuses = trace.status
+        diverged = statuses.count("diverged")
+        failed = statuses.count("failed")
+        evals = _mean_or_nan(trace.evaluations)
+        cost_evals = _mean_or_nan(trace.cost_evaluations)
+        dt = float(trace.t[1] - trace.t[0]) if trace.t.size > 1 else math.nan
+        lag, lag_rms = tracking_lag(trace.target, trace.actual_end, dt)
     finite = bool(st.finite and ss.u_finite)
-    dt = float(trace.t[1] - trace.t[0]) if trace.t.size > 1 else math.nan
-    lag, lag_rms = tracking_lag(trace.target, trace.actual_end, dt)
     r_min = st.r_min if math.isfinite(st.r_min) else math.nan
     peak_cmd = st.peak["bd_cmd"]
     reached = all(t is not None for t in rts)
     safe = is_safe(r_min, peak_cmd, steer_rate_max)
-    evals = _mean_or_nan(trace.evaluations)
-    cost_evals = _mean_or_nan(trace.cost_evaluations)
     return {
         "evaluations_mean": evals,
         "cost_evaluations_mean": cost_evals,
@@ -648,7 +800,7 @@ def _closed_loop_metrics(trace, scenario, problem: Problem, steer_rate_max) -> d
         "steer_rate_rms_actual": st.rms("bd_act"),
         "drive_rate_peak_actual": st.peak["motor"],
         "time_at_limit_s": float(st.n_at_limit * st.dtp),
-        **violation_metrics(trace),
+        **ss.violation.metrics(),
         "cmd_excess_max": st.excess_max("bd_cmd"),
         "cmd_excess_rms": st.excess_rms("bd_cmd"),
         "cmd_over_limit_steps": int(ss.steps_over_limit),
@@ -658,8 +810,8 @@ def _closed_loop_metrics(trace, scenario, problem: Problem, steer_rate_max) -> d
         "fighting_residual_rms": st.rms("resid"),
         "sign_changes_dphi": ss.sign_changes[0],
         "sign_changes_dtheta": ss.sign_changes[1],
-        "du_rms": float(np.sqrt(np.mean(du_sq))) if du_sq.size else 0.0,
-        "closed_loop_cost": float(stage.sum()),
+        "du_rms": ss.du_rms(),
+        "closed_loop_cost": ss.closed_loop_cost(),
         "track_rms_rho": st.track_rms("rho"),
         "track_max_rho": st.track_max("rho"),
         "track_rms_phi": st.track_rms("phi"),
@@ -678,29 +830,76 @@ def _closed_loop_metrics(trace, scenario, problem: Problem, steer_rate_max) -> d
     }
 
 
+class ViolationStats:
+    """The plans' violation of the limits over a run (docs/constraints.md), reduced a chunk at
+    a time from the per-step columns (:class:`mpc_bench.constraints.Violation` of each step's
+    plan; nan for a step without one).  Maxima are exact; the sums behind the RMS and the mean
+    are compensated running sums (Neumaier) taken value by value in step order, so that they do
+    not depend on the chunk size."""
+
+    COLUMNS = ("viol_rate_max", "viol_rate_rms", "viol_box_max", "slack_sum")
+
+    def __init__(self) -> None:
+        self.max = dict.fromkeys(self.COLUMNS, -math.inf)
+        self._sum = {"rms_sq": [0.0, 0.0], "slack": [0.0, 0.0]}  # [sum, compensation]
+        self.n = dict.fromkeys(self.COLUMNS, 0)
+
+    @staticmethod
+    def _accumulate(acc: list[float], values: np.ndarray) -> None:
+        s, c = acc
+        for x in values.tolist():
+            t = s + x
+            c += (s - t) + x if abs(s) >= abs(x) else (x - t) + s
+            s = t
+        acc[0], acc[1] = s, c
+
+    def add(self, block) -> None:
+        for key in self.COLUMNS:
+            if key not in block:
+                continue
+            v = np.asarray(block[key], dtype=float)
+            v = v[np.isfinite(v)]
+            if not v.size:
+                continue
+            self.n[key] += int(v.size)
+            self.max[key] = max(self.max[key], float(v.max()))
+            if key == "viol_rate_rms":
+                self._accumulate(self._sum["rms_sq"], v * v)
+            elif key == "slack_sum":
+                self._accumulate(self._sum["slack"], v)
+
+    def metrics(self) -> dict[str, float]:
+        """The run's violation metrics (RunMetrics fields); NaN without a plan (``pf``).  Every
+        plan has the same M·N rows, so the RMS of the per-step RMS is the RMS over every row
+        of every plan."""
+        nan = math.nan
+
+        def mx(key):
+            return self.max[key] if self.n[key] else nan
+
+        n_rms, n_slack = self.n["viol_rate_rms"], self.n["slack_sum"]
+        rms_sq, slack = (sum(self._sum[k]) for k in ("rms_sq", "slack"))
+        return {
+            "plan_excess_max": mx("viol_rate_max"),
+            "plan_excess_rms": math.sqrt(rms_sq / n_rms) if n_rms else nan,
+            "plan_box_excess_max": mx("viol_box_max"),
+            "plan_slack_max": mx("slack_sum"),
+            "plan_slack_mean": slack / n_slack if n_slack else nan,
+        }
+
+
 def violation_metrics(trace) -> dict[str, float]:
-    """The plans' violation of the limits over a run (docs/constraints.md), from the per-step
-    columns of the trace (:class:`mpc_bench.constraints.Violation` of each step's plan): the
-    largest and the RMS rate excess (every plan has the same M·N rows, so the RMS of the
-    per-step RMS is the RMS over every row of every plan), the largest box excess, and the
-    largest and the mean slack Σ excess.  NaN without a plan (``pf``)."""
-
-    def col(name):
-        v = getattr(trace, name, None)
-        v = np.zeros(0) if v is None else np.asarray(v, dtype=float)
-        return v[np.isfinite(v)]
-
-    rate_max, rate_rms, box, slack = (
-        col(n) for n in ("viol_rate_max", "viol_rate_rms", "viol_box_max", "slack_sum")
+    """:class:`ViolationStats` of a trace's whole per-step columns (a hand-made trace; the
+    simulator reduces its own chunk by chunk, ``Trace.step_stats.violation``)."""
+    vs = ViolationStats()
+    vs.add(
+        {
+            k: getattr(trace, k)
+            for k in ViolationStats.COLUMNS
+            if getattr(trace, k, None) is not None
+        }
     )
-    nan = math.nan
-    return {
-        "plan_excess_max": float(rate_max.max()) if rate_max.size else nan,
-        "plan_excess_rms": float(np.sqrt(np.mean(rate_rms**2))) if rate_rms.size else nan,
-        "plan_box_excess_max": float(box.max()) if box.size else nan,
-        "plan_slack_max": float(slack.max()) if slack.size else nan,
-        "plan_slack_mean": float(slack.mean()) if slack.size else nan,
-    }
+    return vs.metrics()
 
 
 def _mean_or_nan(x) -> float:
@@ -742,35 +941,41 @@ def compute_gaps(trace, controller, every: int, reference=None) -> Gaps | None:
     """
     from .reference import ReferenceSolver, gap, reference_failed
 
-    if trace.U is None or every <= 0:
+    if not trace.planned or every <= 0:
         return None
     limits = getattr(controller, "limits", None)  # the constrained variant: gaps on Φ
     ref = reference or ReferenceSolver(
         controller.cfg, controller.robot.singular_points(), limits=limits
     )
-    steps = np.arange(0, trace.t.size, every)  # t is whole in either path
+    S = trace.n_steps or trace.t.size  # a hand-made trace may not say
+    steps = np.arange(0, S, every)
     J_star = np.full(steps.size, np.nan)
     g_abs, g_rel = np.full(steps.size, np.nan), np.full(steps.size, np.nan)
     fails = unsolved = false_ok = 0
-    for n, k in enumerate(steps):
-        U = trace.plan(k)
-        if U is None or not np.isfinite(U).all():
-            continue
-        # a streamed run keeps x0 and xdot_d of the planned steps only (Trace.plan_state)
-        x0, xdot_d = trace.plan_state(k)
-        res = ref.solve(x0, xdot_d, [U, np.zeros_like(U)])
-        if res.status != "ok":  # no start converged: no trustworthy J* at this step
-            unsolved += 1
-            continue
-        J = (
-            controller.eval_problem.cost(x0, xdot_d, U, "smoothed")
-            if limits is None
-            else limits.merit(x0, xdot_d, U)
-        )
-        J_star[n] = res.J_star
-        g_abs[n], g_rel[n] = gap(J, res.J_star)
-        fails += bool(reference_failed(J, res.J_star))
-        false_ok += bool(trace.status[k] == "ok" and g_rel[n] > FALSE_SUCCESS_RTOL)
+    # the planned steps in order (from memory, or a streamed run's spill a block at a time);
+    # those that are gap steps are solved, in step order (the reference warm-starts)
+    for b in trace.plan_blocks():
+        for j, k in enumerate(b["step"].tolist()):
+            if k % every:
+                continue
+            n = k // every
+            U = b["U"][j]
+            if not np.isfinite(U).all():
+                continue
+            x0, xdot_d = b["x0"][j], b["xdot_d"][j]
+            res = ref.solve(x0, xdot_d, [U, np.zeros_like(U)])
+            if res.status != "ok":  # no start converged: no trustworthy J* at this step
+                unsolved += 1
+                continue
+            J = (
+                controller.eval_problem.cost(x0, xdot_d, U, "smoothed")
+                if limits is None
+                else limits.merit(x0, xdot_d, U)
+            )
+            J_star[n] = res.J_star
+            g_abs[n], g_rel[n] = gap(J, res.J_star)
+            fails += bool(reference_failed(J, res.J_star))
+            false_ok += bool(b["status"][j] == "ok" and g_rel[n] > FALSE_SUCCESS_RTOL)
     ok = np.isfinite(g_rel)
     summary = GapSummary(
         gap_abs_median=percentile(g_abs[ok], 50),

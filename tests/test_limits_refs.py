@@ -163,7 +163,7 @@ def test_commanded_and_actual_excess_over_the_limit():
     assert st.excess_max("bd_cmd") == pytest.approx(3.0)
     assert st.excess_rms("bd_cmd") == pytest.approx(math.sqrt((9 + 1) * n / (10 * n * M)))
     assert st.excess_max("bd_act") == 0.0 and st.excess_rms("bd_act") == 0.0
-    ss = metrics.StepStats(st.problem, steer_rate_max=10.0)
+    ss = metrics.StepStats(st.problem, 10, steer_rate_max=10.0)
     peak = np.array([4.0, 4.0, 4.0, 13.0, 4.0, 4.0, 4.0, 11.0, 4.0, 10.0])
     z2 = np.zeros((10, 2))
     ss.add({"u": z2, "x0": np.zeros((10, 4)), "xdot_d": z2, "steer_peak_cmd": peak})
