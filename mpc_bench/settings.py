@@ -176,7 +176,8 @@ _OTHER = [
         "tol",
         "mid",
         "-",
-        "NLP tolerance profile (ipopt, ipopt-jit, fatrop): low (1e-3) | mid (1e-6) | high (1e-9)",
+        "NLP tolerance profile (ipopt, fatrop and their -jit variants): "
+        "low (1e-3) | mid (1e-6) | high (1e-9)",
         str,
         choices=("low", "mid", "high"),
         scope="nlp",

@@ -1,9 +1,10 @@
-"""The compiled-tier exact references: ``fatrop`` and ``ipopt-jit``.
+"""The compiled-tier exact references: ``fatrop``, ``ipopt-jit`` and ``fatrop-jit``.
 
 Both minimise the cost ``ipopt`` minimises (the same multiple-shooting terms,
 :func:`mpc_bench.casadi_model.multiple_shooting_terms`); here they must reach the same optimum
 as ``ipopt`` and the reference J* on cold solves, stay silent, map their statuses, fall back
-like ``ipopt``, and ``ipopt-jit`` must be unavailable, with a hint, without a C compiler.
+like ``ipopt``, and the ``-jit`` variants must reach their uncompiled counterparts' optimum, reuse
+their compiled solver in a process, and be unavailable, with a hint, without a C compiler.
 """
 
 from __future__ import annotations
@@ -16,8 +17,8 @@ import pytest
 from mpc_bench import casadi_model
 from mpc_bench.casadi_model import map_fatrop_status, stage_ordered_nlp
 from mpc_bench.controllers import availability, build_controller, get_controller
-from mpc_bench.controllers import ipopt_ as ipopt_mod
-from mpc_bench.controllers.fatrop_ import FatropController
+from mpc_bench.controllers import jit as jit_mod
+from mpc_bench.controllers.fatrop_ import FatropController, FatropJitController
 from mpc_bench.controllers.ipopt_ import IpoptController, IpoptJitController
 from mpc_bench.errors import SolverNotFound
 from mpc_bench.problem import Problem
@@ -233,14 +234,87 @@ def test_ipopt_jit_unavailable_without_a_compiler(monkeypatch):
     assert availability("ipopt")[0] and availability("fatrop")[0]  # they need no compiler
 
 
+def test_fatrop_jit_unavailable_without_a_compiler(monkeypatch):
+    monkeypatch.setattr(casadi_model.shutil, "which", lambda name: None)
+    ok, hint = availability("fatrop-jit")
+    assert not ok and hint == availability("ipopt-jit")[1]  # the same hint as ipopt-jit's
+    with pytest.raises(SolverNotFound, match="fatrop-jit.*unavailable"):
+        build_controller("fatrop-jit", SETTINGS, ROBOT)
+    with pytest.raises(SolverNotFound, match="fatrop-jit"):
+        FatropJitController(SETTINGS, ROBOT)  # built directly, past the availability check
+
+
+# ----------------------------------------------------------------------------- fatrop-jit
+@pytest.fixture(scope="module")
+def fatrop_jit():
+    return build_controller("fatrop-jit", SETTINGS, ROBOT)
+
+
+def test_fatrop_jit_is_registered():
+    assert get_controller("fatrop-jit") is FatropJitController
+    assert issubclass(FatropJitController, FatropController)
+    assert FatropJitController.scopes == FatropController.scopes
+
+
+@pytest.mark.slow
+def test_fatrop_jit_agrees_with_fatrop_ipopt_and_reference(fatrop_jit, ipopt, reference):
+    """The compiled NLP's optimum is fatrop's (same iterates up to rounding) and ipopt's."""
+    assert fatrop_jit.name == "fatrop-jit"
+    cases = _cases(4)
+    _agree_cold(fatrop_jit, ipopt, reference, cases)
+    plain = FatropController(SETTINGS, ROBOT)
+    for x0, target in cases:
+        fatrop_jit.reset()
+        plain.reset()
+        a, b = fatrop_jit.step(x0, target), plain.step(x0, target)
+        assert a.status == b.status == "ok"
+        assert a.cost == pytest.approx(b.cost, rel=1e-8)
+        np.testing.assert_allclose(a.U, b.U, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_fatrop_jit_reuses_the_compiled_solver(fatrop_jit):
+    second = build_controller("fatrop-jit", SETTINGS, ROBOT)
+    assert second.jit_cached and second.nlp is fatrop_jit.nlp
+    assert second._call is not fatrop_jit._call  # its own buffers on the shared solver
+    other = build_controller("fatrop-jit", {**SETTINGS, "tol": "low"}, ROBOT)
+    assert not other.jit_cached  # another problem (tolerance): compiled anew
+
+
+@pytest.mark.slow
+def test_fatrop_jit_failed_solve_is_recorded(fatrop_jit, capfd, tmp_path, monkeypatch):
+    """A failed solve (here: a non-finite x0, then an iterate fatrop calls a success but is
+    NaN) is a recorded failed step with the shifted previous plan, silent, leaving no files."""
+    monkeypatch.chdir(tmp_path)
+    fatrop_jit.reset()
+    x0, target = _cases(1)[0]
+    good = fatrop_jit.step(x0, target)
+    assert good.status == "ok"
+    bad = fatrop_jit.step(np.array([np.nan, 0.0, 0.0, 0.0]), target)
+    assert bad.status == "failed" and not bad.ok
+    assert bad.info["fallback"] == "shifted previous plan"
+    np.testing.assert_array_equal(bad.U[:-1], good.U[1:])
+    solve = fatrop_jit._call._eval
+
+    def from_nan():
+        fatrop_jit._call.x0[:] = np.nan
+        solve()
+
+    monkeypatch.setattr(fatrop_jit._call, "_eval", from_nan)
+    nan = fatrop_jit.step(x0, target)
+    assert nan.status == "failed" and np.isfinite(nan.u).all()
+    out, err = capfd.readouterr()
+    assert out == "" and err == "" and list(tmp_path.iterdir()) == []
+
+
 def test_jit_options_use_the_checked_compiler(monkeypatch):
     monkeypatch.setattr(casadi_model.shutil, "which", lambda name: f"/opt/bin/{name}")
     compiler = casadi_model.jit_compiler()
     assert compiler == "/opt/bin/cc"
-    with casadi_model.jit_options(compiler, ipopt_mod.JIT_FLAGS) as opts:
+    with casadi_model.jit_options(compiler, jit_mod.JIT_FLAGS) as opts:
         assert opts["jit"] and opts["compiler"] == "shell"
         assert opts["jit_options"]["compiler"] == opts["jit_options"]["linker"] == compiler
-        assert opts["jit_options"]["flags"] == list(ipopt_mod.JIT_FLAGS)
+        assert opts["jit_options"]["flags"] == list(jit_mod.JIT_FLAGS)
 
 
 @pytest.mark.parametrize("cls", [FatropController, IpoptController])

@@ -40,6 +40,7 @@ LOWER_LAYERS: list[tuple[str, ...]] = [
     ("controllers.qp.osqp_", "controllers.qp.qpsolvers_"),
     ("controllers.qp",),
     ("controllers.base",),
+    ("controllers.jit",),  # the -jit variants' compile and per-process cache
     ("controllers.step_rules",),  # the PMP descent loop and its step-width rules
     ("codegen.pmp_rules",),  # the compiled rules take their constants from step_rules
     ("controllers.pmp_limits",),  # pmp's augmented Lagrangian and projection (constraints=limits)

@@ -19,6 +19,7 @@ _REGISTRY: dict[str, tuple[str, str]] = {
     "ipopt": ("ipopt_", "IpoptController"),
     "ipopt-jit": ("ipopt_", "IpoptJitController"),
     "fatrop": ("fatrop_", "FatropController"),
+    "fatrop-jit": ("fatrop_", "FatropJitController"),
     "sqp": ("sqp", "SQPController"),
     "sqp-rti": ("sqp", "SQPRTIController"),
     "pf": ("pf", "PFController"),

@@ -26,6 +26,10 @@ s_k ≥ 0 and the box on u_k follow its defect, the order fatrop's structure det
 fatrop can stop, reporting success, at a stationary point that is not the best minimum of this
 non-convex cost: the gap computation counts such steps as ``false_successes``
 (:func:`mpc_bench.metrics.compute_gaps`).
+
+``fatrop-jit`` (:class:`FatropJitController`) is the same controller with the NLP's functions
+JIT-compiled to C when it is built, as ``ipopt-jit`` is to ``ipopt``; it is unavailable without
+a C compiler.
 """
 
 from __future__ import annotations
@@ -40,6 +44,7 @@ from ..casadi_model import (
     N_PARAM,
     SolverCall,
     StageLimitsNLP,
+    StageNLP,
     build_fatrop_limits_nlp,
     build_fatrop_nlp,
     map_fatrop_status,
@@ -47,6 +52,7 @@ from ..casadi_model import (
 from ..errors import ConfigError
 from .base import Controller, StepResult, shift_plan
 from .ipopt_ import MAX_ITER, TOL_PROFILES, warm_states
+from .jit import JitBuild
 
 
 class FatropController(Controller):
@@ -62,19 +68,32 @@ class FatropController(Controller):
         self._extra_options = dict(options or {})
         super().__init__(settings, robot)
 
-    def _build(self) -> None:
+    def _read_settings(self) -> None:
         profile = str(self.settings.get("tol", "mid"))
         if profile not in TOL_PROFILES:
             raise ConfigError(f"setting tol = {profile!r} is not one of: {', '.join(TOL_PROFILES)}")
         self.tol_profile = profile
         self.tol = TOL_PROFILES[profile]
+
+    def _build(self) -> None:
+        self._read_settings()
+        self._build_with(self._build_nlp())
+
+    def _build_nlp(self) -> StageNLP | StageLimitsNLP:
+        """The NLP of the settings read, with the ``nlpsol`` options of ``self._extra_options``."""
         if self.limits is not None:
-            self._build_limits()
-            return
+            return self._build_limits_nlp()
         options = {**CALL_OPTIONS, **self._extra_options}
-        self.nlp = build_fatrop_nlp(
+        return build_fatrop_nlp(
             self.cfg, self.eval_problem.C, self.tol, max_iter=MAX_ITER, options=options
         )
+
+    def _build_with(self, nlp: StageNLP | StageLimitsNLP) -> None:
+        """Take ``nlp`` as this controller's solver (the settings already read)."""
+        if isinstance(nlp, StageLimitsNLP):
+            self._take_limits_nlp(nlp)
+            return
+        self.nlp = nlp
         self._solver = self.nlp.solver
         # the solver called on buffers allocated once (no DM conversions per step)
         self._call = SolverCall(self._solver)
@@ -148,9 +167,9 @@ class FatropController(Controller):
     # ------------------------------------------------------------ the constrained variant
     # Kept apart from the plain path above (docs/constraints.md): the plain NLP and its
     # step are untouched, the constrained one has its own layout (StageLimitsNLP).
-    def _build_limits(self) -> None:
+    def _build_limits_nlp(self) -> StageLimitsNLP:
         assert self.limits is not None
-        self.nlp_limits = build_fatrop_limits_nlp(
+        return build_fatrop_limits_nlp(
             self.cfg,
             self.eval_problem.C,
             self.limits,
@@ -158,6 +177,9 @@ class FatropController(Controller):
             max_iter=MAX_ITER,
             options=self._extra_options,
         )
+
+    def _take_limits_nlp(self, nlp: StageLimitsNLP) -> None:
+        self.nlp_limits = nlp
         self._p = np.empty(N_PARAM)
 
     def _solve_limits(self, x0, xdot_d) -> StepResult:
@@ -213,3 +235,19 @@ class FatropController(Controller):
             info["solver_slack_sum"] = float(S.sum())
         self._U = U
         return self.plan_result(x0, xdot_d, U, status, iters, solver_time_s=t_solver, info=info)
+
+
+class FatropJitController(JitBuild, FatropController):
+    """``fatrop-jit``: the ``fatrop`` controller with the NLP's functions compiled to C at build
+    (:class:`mpc_bench.controllers.jit.JitBuild`, the mechanism of ``ipopt-jit``).
+
+    Everything but the evaluation of f, g and their derivatives is ``fatrop``'s (same NLP, same
+    primal warm start, status mapping, fallback and SolverCall buffers; the constrained variant
+    is compiled the same way).  fatrop spends most of its own time evaluating the NLP's
+    functions in CasADi's SX virtual machine (docs/solvers.md), which is what the compile removes.
+    """
+
+    name = "fatrop-jit"
+    description = (
+        "fatrop with CasADi jit: the NLP's functions compiled to C (shell compiler) at build"
+    )

@@ -30,7 +30,6 @@ JIT-compiled to C when it is built; it is unavailable without a C compiler.
 from __future__ import annotations
 
 import math
-from collections import OrderedDict
 from typing import Any
 
 import numpy as np
@@ -41,12 +40,11 @@ from ..casadi_model import (
     SolverCall,
     build_ipopt_limits_nlp,
     build_ipopt_nlp,
-    jit_compiler,
-    jit_options,
     map_status,
 )
-from ..errors import ConfigError, SolverNotFound
+from ..errors import ConfigError
 from .base import Controller, StepResult, shift_plan
+from .jit import JitBuild
 
 #: Named IPOPT tolerance profiles (setting ``tol``): IPOPT ``tol`` and ``constr_viol_tol``;
 #: ``acceptable_tol`` is one decade looser (:func:`mpc_bench.casadi_model.tolerance_options`).
@@ -89,31 +87,31 @@ class IpoptController(Controller):
 
     def _build(self) -> None:
         self._read_settings()
+        self._build_with(self._build_nlp())
+
+    def _build_nlp(self):
+        """The NLP of the settings read, with the ``nlpsol`` options of ``self._extra_options``."""
+        options = {**CALL_OPTIONS, **self._extra_options}
         if self.limits is not None:
             # the constrained variant (docs/constraints.md): slack, 2MN rate rows, the box
-            self._build_with(
-                build_ipopt_limits_nlp(
-                    self.cfg,
-                    self.eval_problem.C,
-                    self.limits,
-                    self.shooting,
-                    self.tol,
-                    max_iter=MAX_ITER,
-                    warm_start=True,
-                    options={**CALL_OPTIONS, **self._extra_options},
-                )
-            )
-            return
-        self._build_with(
-            build_ipopt_nlp(
+            return build_ipopt_limits_nlp(
                 self.cfg,
                 self.eval_problem.C,
+                self.limits,
                 self.shooting,
                 self.tol,
                 max_iter=MAX_ITER,
                 warm_start=True,
-                options={**CALL_OPTIONS, **self._extra_options},
+                options=options,
             )
+        return build_ipopt_nlp(
+            self.cfg,
+            self.eval_problem.C,
+            self.shooting,
+            self.tol,
+            max_iter=MAX_ITER,
+            warm_start=True,
+            options=options,
         )
 
     def _build_with(self, nlp) -> None:
@@ -225,25 +223,12 @@ class IpoptController(Controller):
         res.info["solver_status"] = str(stats.get("return_status", "unknown"))
 
 
-#: Compiler flags of ``ipopt-jit``.  -O1: on the project's loaded 2-core machine, 150 cold
-#: solves interleaved in one process took 0.894 (-O1) and 0.895 (-O3) of the uncompiled time,
-#: and the compile took 14 s against 26 s (docs/solvers.md).
-JIT_FLAGS: tuple[str, ...] = ("-O1",)
-
-#: Compiled NLPs of this process, by everything that defines them (problem numbers, singular
-#: points, shooting, tolerance, options): a second controller of the same problem reuses the
-#: library instead of compiling it again (``jit_cached``).  At most :data:`JIT_CACHE_SIZE`.
-_JIT_CACHE: OrderedDict[tuple, Any] = OrderedDict()
-JIT_CACHE_SIZE = 8
-
-
-class IpoptJitController(IpoptController):
-    """``ipopt-jit``: the ``ipopt`` controller with the NLP's functions compiled to C at build.
+class IpoptJitController(JitBuild, IpoptController):
+    """``ipopt-jit``: the ``ipopt`` controller with the NLP's functions compiled to C at build
+    (:class:`mpc_bench.controllers.jit.JitBuild`).
 
     Everything but the evaluation of f, g and their derivatives is ``ipopt``'s (same NLP, same
-    warm start, status mapping and fallback).  The compile is part of ``build_time_s`` the first
-    time a problem is built in a process; later builds of the same problem reuse the compiled
-    solver (``jit_cached`` is then True and ``build_time_s`` holds no compile).
+    warm start, status mapping and fallback).
     """
 
     name = "ipopt-jit"
@@ -251,47 +236,5 @@ class IpoptJitController(IpoptController):
         "ipopt with CasADi jit: the NLP's functions compiled to C (shell compiler) at build"
     )
 
-    @classmethod
-    def available(cls, settings: dict[str, Any] | None = None) -> tuple[bool, str]:
-        if jit_compiler() is None:
-            return False, (
-                "CasADi's jit needs a C compiler: install one so that `cc` is on PATH "
-                "(e.g. `apt-get install gcc`)"
-            )
-        return True, ""
-
-    def _build(self) -> None:
-        compiler = jit_compiler()
-        if compiler is None:  # build_controller checks available() first; direct use lands here
-            raise SolverNotFound("controller 'ipopt-jit' is unavailable: no C compiler (cc)")
-        self._read_settings()
-        key = (
-            repr(self.cfg),
-            np.asarray(self.eval_problem.C, dtype=float).tobytes(),
-            self.shooting,
-            self.tol_profile,
-            # the constrained NLP also depends on the limits and on the wheel positions
-            repr(self.limits_cfg),
-            None
-            if self.limits is None
-            else (self.limits.x_over_d.tobytes(), self.limits.y_over_d.tobytes()),
-            repr(sorted(self._extra_options.items())),
-            compiler,
-            JIT_FLAGS,
-        )
-        cached = _JIT_CACHE.get(key)
-        self.jit_cached = cached is not None
-        if cached is not None:
-            _JIT_CACHE.move_to_end(key)
-            self._build_with(cached)
-            return
-        base = self._extra_options
-        with jit_options(compiler, JIT_FLAGS) as opts:
-            self._extra_options = {**opts, **base}
-            try:
-                super()._build()
-            finally:
-                self._extra_options = base
-        _JIT_CACHE[key] = self.nlp
-        while len(_JIT_CACHE) > JIT_CACHE_SIZE:
-            _JIT_CACHE.popitem(last=False)
+    def _nlp_key(self) -> tuple:
+        return (self.shooting,)
