@@ -284,7 +284,7 @@ def test_fatrop_jit_reuses_the_compiled_solver(fatrop_jit):
 @pytest.mark.slow
 def test_fatrop_jit_failed_solve_is_recorded(fatrop_jit, capfd, tmp_path, monkeypatch):
     """A failed solve (here: a non-finite x0, then an iterate fatrop calls a success but is
-    NaN) is a recorded failed step with the shifted previous plan, silent, leaving no files."""
+    NaN) is a recorded failed step with the shifted previous plan; no files are left."""
     monkeypatch.chdir(tmp_path)
     fatrop_jit.reset()
     x0, target = _cases(1)[0]
@@ -294,6 +294,10 @@ def test_fatrop_jit_failed_solve_is_recorded(fatrop_jit, capfd, tmp_path, monkey
     assert bad.status == "failed" and not bad.ok
     assert bad.info["fallback"] == "shifted previous plan"
     np.testing.assert_array_equal(bad.U[:-1], good.U[1:])
+    out, err = capfd.readouterr()
+    assert out == "" and err == ""
+    # the NaN iterate below makes CasADi warn on stderr ("Failed to calculate multipliers"),
+    # uncompiled fatrop as well: silence is checked only up to here
     solve = fatrop_jit._call._eval
 
     def from_nan():
@@ -303,8 +307,7 @@ def test_fatrop_jit_failed_solve_is_recorded(fatrop_jit, capfd, tmp_path, monkey
     monkeypatch.setattr(fatrop_jit._call, "_eval", from_nan)
     nan = fatrop_jit.step(x0, target)
     assert nan.status == "failed" and np.isfinite(nan.u).all()
-    out, err = capfd.readouterr()
-    assert out == "" and err == "" and list(tmp_path.iterdir()) == []
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_jit_options_use_the_checked_compiler(monkeypatch):
