@@ -282,6 +282,22 @@ def test_fatrop_jit_reuses_the_compiled_solver(fatrop_jit):
 
 
 @pytest.mark.slow
+def test_fatrop_jit_constrained_variant_is_fatrops():
+    """constraints=limits: the compiled constrained NLP reaches fatrop's optimum and slack."""
+    s = resolve({"tol": "high", "constraints": "limits"})
+    jit, plain = build_controller("fatrop-jit", s, ROBOT), FatropController(s, ROBOT)
+    assert not jit.jit_cached  # the constrained NLP is another problem than the plain one
+    for x0, target in _cases(3):
+        jit.reset()
+        plain.reset()
+        a, b = jit.step(x0, target), plain.step(x0, target)
+        assert a.status == b.status == "ok"
+        assert a.cost == pytest.approx(b.cost, rel=1e-8)
+        assert a.info["solver_slack_sum"] == pytest.approx(b.info["solver_slack_sum"], abs=1e-8)
+        np.testing.assert_allclose(a.U, b.U, atol=1e-6)
+
+
+@pytest.mark.slow
 def test_fatrop_jit_failed_solve_is_recorded(fatrop_jit, capfd, tmp_path, monkeypatch):
     """A failed solve (here: a non-finite x0, then an iterate fatrop calls a success but is
     NaN) is a recorded failed step with the shifted previous plan; no files are left."""
