@@ -77,6 +77,21 @@ def _agree_cold(ctrl, ipopt, reference, cases):
         np.testing.assert_allclose(a.U, b.U, atol=1e-5)
 
 
+def _same_optimum(ctrl, other, cases):
+    """Cold steps of ``ctrl`` and ``other`` on ``cases`` reach the same optimum; the pairs of
+    step results."""
+    out = []
+    for x0, target in cases:
+        ctrl.reset()
+        other.reset()
+        a, b = ctrl.step(x0, target), other.step(x0, target)
+        assert a.status == b.status == "ok"
+        assert a.cost == pytest.approx(b.cost, rel=1e-8)
+        np.testing.assert_allclose(a.U, b.U, atol=1e-6)
+        out.append((a, b))
+    return out
+
+
 # ----------------------------------------------------------------------------- fatrop
 def test_registry_builds_fatrop():
     assert get_controller("fatrop") is FatropController
@@ -262,14 +277,7 @@ def test_fatrop_jit_agrees_with_fatrop_ipopt_and_reference(fatrop_jit, ipopt, re
     assert fatrop_jit.name == "fatrop-jit"
     cases = _cases(4)
     _agree_cold(fatrop_jit, ipopt, reference, cases)
-    plain = FatropController(SETTINGS, ROBOT)
-    for x0, target in cases:
-        fatrop_jit.reset()
-        plain.reset()
-        a, b = fatrop_jit.step(x0, target), plain.step(x0, target)
-        assert a.status == b.status == "ok"
-        assert a.cost == pytest.approx(b.cost, rel=1e-8)
-        np.testing.assert_allclose(a.U, b.U, atol=1e-6)
+    _same_optimum(fatrop_jit, FatropController(SETTINGS, ROBOT), cases)
 
 
 @pytest.mark.slow
@@ -285,16 +293,10 @@ def test_fatrop_jit_reuses_the_compiled_solver(fatrop_jit):
 def test_fatrop_jit_constrained_variant_is_fatrops():
     """constraints=limits: the compiled constrained NLP reaches fatrop's optimum and slack."""
     s = resolve({"tol": "high", "constraints": "limits"})
-    jit, plain = build_controller("fatrop-jit", s, ROBOT), FatropController(s, ROBOT)
+    jit = build_controller("fatrop-jit", s, ROBOT)
     assert not jit.jit_cached  # the constrained NLP is another problem than the plain one
-    for x0, target in _cases(3):
-        jit.reset()
-        plain.reset()
-        a, b = jit.step(x0, target), plain.step(x0, target)
-        assert a.status == b.status == "ok"
-        assert a.cost == pytest.approx(b.cost, rel=1e-8)
+    for a, b in _same_optimum(jit, FatropController(s, ROBOT), _cases(3)):
         assert a.info["solver_slack_sum"] == pytest.approx(b.info["solver_slack_sum"], abs=1e-8)
-        np.testing.assert_allclose(a.U, b.U, atol=1e-6)
 
 
 @pytest.mark.slow
