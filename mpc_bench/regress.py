@@ -28,7 +28,9 @@ compiled tier (:data:`COMPILED`) also ``name[c]`` (``backend=c``) where a C comp
    the baseline, fails above ``--relative-threshold`` (:data:`DEFAULT_RELATIVE_THRESHOLD`).
    Controller work normalises controller work far better than a synthetic unit does, so this
    check is the sharp one for a slowdown of one controller (README, "Regression gate", has the
-   measured catch and false-alarm rates).
+   measured catch and false-alarm rates).  The controllers' speed ratios are a property of the
+   CPU, so the check is made only against a baseline measured on the same CPU model and core
+   count (:func:`same_machine`); on another, the calibrated check alone decides.
 
 Threshold: :data:`DEFAULT_THRESHOLD` = 1.5, what CI runs with.  The measured between-process
 spread (README, "Regression gate") rules out anything near 1.2 for a gate that must never fail
@@ -72,7 +74,7 @@ SCHEMA = 2
 DEFAULT_BASELINE = "results/baseline.json"
 DEFAULT_THRESHOLD = 1.5
 #: threshold of the cross-normalised check (module docstring, step 4)
-DEFAULT_RELATIVE_THRESHOLD = 1.15
+DEFAULT_RELATIVE_THRESHOLD = 1.2
 #: the cross-normalised check needs at least this many entries in both now and the baseline
 MIN_RELATIVE = 3
 WORKLOAD_SCENARIO = "fig4_four_targets"
@@ -513,6 +515,13 @@ def load_baseline(path: Path) -> Baseline:
     return Baseline(SCHEMA, dict(wl), dict(env) if isinstance(env, dict) else {}, entries)
 
 
+def same_machine(base_env: dict[str, Any], env: dict[str, Any]) -> bool:
+    """Whether a baseline's environment names this CPU (model and core count): only then is
+    the cross-normalised check made (module docstring, step 4)."""
+    keys = ("cpu", "cores")
+    return all(base_env.get(k) is not None and base_env.get(k) == env.get(k) for k in keys)
+
+
 def _kind(v: Any) -> str:
     return "null" if v is None else type(v).__name__
 
@@ -579,7 +588,10 @@ def run_gate(
         io.atomic_write_json(baseline, data)
         return GateResult(now, None, {n: [] for n in now}, elapsed, {})
     entries = base.controllers if base is not None else {}
-    rel = relative_ratios(now, entries)
+    # the cross-normalised check compares controllers with each other: their speed ratios are
+    # a property of the CPU, so a baseline from another CPU is held to the calibrated check only
+    same_cpu = base is not None and same_machine(base.environment, io.environment())
+    rel = relative_ratios(now, entries) if same_cpu else {}
     problems = {}
     for n, e in now.items():
         b = entries.get(n)

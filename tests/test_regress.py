@@ -24,6 +24,7 @@ from mpc_bench.regress import (
     gate_entries,
     parse_slowdown,
     relative_ratios,
+    same_machine,
     select,
     split_entry,
 )
@@ -120,6 +121,14 @@ def test_compare_entry_rules():
 
 def _cpu(**times):
     return {n: BaselineEntry(1.0, t, t, 1e-3, 10, 1, 1.0, (), True) for n, t in times.items()}
+
+
+def test_cross_normalised_check_needs_the_same_cpu():
+    env = {"cpu": "Intel(R) Xeon(R) Processor", "cores": 2}
+    assert same_machine(env, dict(env))
+    assert not same_machine(env, {**env, "cpu": "AMD EPYC"})
+    assert not same_machine(env, {**env, "cores": 8})
+    assert not same_machine({}, env)  # a baseline that does not say: no cross-normalised check
 
 
 def test_relative_ratios_read_a_single_slowdown_exactly():

@@ -83,6 +83,11 @@ def main(args) -> int:
     if args.update:
         print(f"\nwrote baseline {path} ({len(res.now)} controllers, {res.elapsed_s:.1f} s)")
         return 0
+    if not res.relative:
+        print(
+            "\nthe cross-normalised check was not made (a baseline from another CPU, or fewer "
+            "than 3 entries in both): the calibrated check alone decides"
+        )
     verdict = "FAIL" if res.failed else "ok"
     count = len(res.now)
     print(f"\nregress: {verdict} ({count} controllers, {res.elapsed_s:.1f} s, baseline {path})")
