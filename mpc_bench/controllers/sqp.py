@@ -82,6 +82,7 @@ step (nan if the backend reports none); the backends share one protocol and resu
 from __future__ import annotations
 
 import math
+from functools import partial
 
 import numpy as np
 
@@ -115,6 +116,21 @@ PRED_NEG_TOL = 1e-6
 OSQP_SLACK_SCALE = 1e-2
 #: up to this horizon the stage-Hessian map is one precomputed (3N × 4N²) matrix (N = 40: 15 MB)
 DENSE_MAP_MAX_N = 40
+
+
+def qp_attempt(solve) -> tuple[np.ndarray | None, bool, float, str, str, int | None]:
+    """One QP solve that never raises (docs/faults.md: a backend must never take the run down):
+    (x, ok, the backend's solver time, the error text, its status, its iterations).  A raise,
+    a reported failure and non-finite values all come back as ``ok = False``."""
+    try:
+        res = solve()
+    except Exception as exc:
+        return None, False, math.nan, f"{type(exc).__name__}: {exc}", "raised", None
+    x, ok = res.x, bool(res.ok)
+    err = "" if ok else f"QP backend reported failure ({res.status})"
+    if ok and x is not None and not np.isfinite(x).all():
+        ok, err = False, "QP backend returned non-finite values"
+    return x, ok, res.solver_time_s, err, res.status, res.iterations
 
 
 class SQPController(Controller):
@@ -357,23 +373,12 @@ class SQPController(Controller):
             H = self.qp_hessian(U, Z0)
             q.reshape(2, N).T[:] = g
             n_qp += 1
-            try:
-                res = qp.solve(H, q)
-            except Exception as exc:  # a backend must never take the run down (docs/faults.md)
-                d, ok, t = None, False, math.nan
-                err = f"{type(exc).__name__}: {exc}"
-                qp_status = "raised"
-            else:
-                d, ok, t = res.x, res.ok, res.solver_time_s
-                err = "" if ok else f"QP backend reported failure ({res.status})"
-                qp_status = res.status
-                if res.iterations is not None:
-                    qp_iterations = (qp_iterations or 0) + res.iterations
+            d, ok, t, err, qp_status, n_iter = qp_attempt(partial(qp.solve, H, q))
+            if n_iter is not None:
+                qp_iterations = (qp_iterations or 0) + n_iter
             if math.isfinite(t):
                 solver_time += t
                 timed = True
-            if ok and d is not None and not np.isfinite(d).all():
-                ok, err = False, "QP backend returned non-finite values"
             if not ok or d is None:
                 stats = _qp_stats(it, 1, qp_iterations, solver_time if timed else math.nan)
                 stats["qp_status"] = qp_status
@@ -509,24 +514,21 @@ class SQPController(Controller):
             if self.qp_log is not None:
                 self.qp_log.append(qpd.copy())
             n_qp += 1
-            try:
-                res = qp.solve(
-                    qpd.P, qpd.q, qpd.lb, qpd.ub, A=qpd.A, l=qpd.l, u=qpd.u, initvals=qpd.initvals
+            z, ok, t, err, qp_status, n_iter = qp_attempt(
+                partial(
+                    qp.solve,
+                    *(qpd.P, qpd.q, qpd.lb, qpd.ub),
+                    A=qpd.A,
+                    l=qpd.l,
+                    u=qpd.u,
+                    initvals=qpd.initvals,
                 )
-            except Exception as exc:  # a backend must never take the run down (docs/faults.md)
-                z, ok, t = None, False, math.nan
-                err, qp_status = f"{type(exc).__name__}: {exc}", "raised"
-            else:
-                z, ok, t = res.x, res.ok, res.solver_time_s
-                err = "" if ok else f"QP backend reported failure ({res.status})"
-                qp_status = res.status
-                if res.iterations is not None:
-                    qp_iterations = (qp_iterations or 0) + res.iterations
+            )
+            if n_iter is not None:
+                qp_iterations = (qp_iterations or 0) + n_iter
             if math.isfinite(t):
                 solver_time += t
                 timed = True
-            if ok and z is not None and not np.isfinite(z).all():
-                ok, err = False, "QP backend returned non-finite values"
             if not ok or z is None:
                 stats = _qp_stats(n_qp, 1, qp_iterations, solver_time if timed else math.nan)
                 stats["qp_status"] = qp_status
