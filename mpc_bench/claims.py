@@ -32,9 +32,9 @@ error, steering rates and safety (:func:`tracking_verdicts`):
 - *under the module limit*: the peak commanded steering rate (eq. 4) of `pmp` below
   ``STEER_LIMIT`` (10 rad/s, the module limit of `cob3`).
 
-Hook: :data:`TRACKING_VARIANTS` lists the runs of the comparison as (label, controller,
-overrides); the step-width work adds its best step rule as one more `pmp` entry (e.g.
-``("pmp-best", "pmp", {...})``), and every table and verdict picks it up by label.
+:data:`TRACKING_VARIANTS` lists the runs of the comparison as (label, controller, overrides):
+the paper's fixed step (``pmp``) and the best step-width rule (``pmp-gbb``) each get the
+verdicts, named by their label.
 """
 
 from __future__ import annotations
@@ -52,10 +52,11 @@ from .scenario import Scenario
 TRACK_TOL = 0.25
 R0 = 1.4  #: the paper's influence radius r0 of the potentials (eq. 13)
 STEER_LIMIT = 10.0  #: [rad/s] steering-rate limit of the cob3 wheel modules (docs/robot.md)
-#: the runs of the tracking comparison: (label, controller, overrides).  The hook for the
-#: step-width issue: append ("pmp-<rule>", "pmp", {<its settings>}) to compare its best rule.
+#: the runs of the tracking comparison: (label, controller, overrides): the paper's fixed
+#: step, the best step-width rule (``gbb``, README "Step-width rules"), the exact optimum, pf
 TRACKING_VARIANTS: list[tuple[str, str, dict[str, Any]]] = [
     ("pmp", "pmp", {}),
+    ("pmp-gbb", "pmp", {"step": "gbb"}),
     ("sqp", "sqp", {}),
     ("pf", "pf", {"pf_preset": "cob3-ini"}),
 ]
@@ -277,7 +278,10 @@ def claims_text(rows: list[dict], metrics: Mapping[tuple[str, str], RunMetrics])
         parts.append(markdown(step_rows, {lab: verdicts(step, lab) for lab, _ in PF_VARIANTS}))
     if track_rows:
         track = {k: v for k, v in metrics.items() if k[0] in tracked}
-        parts.append(tracking_markdown(track_rows, tracking_verdicts(track)))
+        # the verdicts of every pmp run of the comparison (the paper's step, then the rules)
+        pmps = [lab for lab, ctrl, _ in TRACKING_VARIANTS if ctrl == "pmp"]
+        verdicts_ = [v for lab in pmps for v in tracking_verdicts(track, lab)]
+        parts.append(tracking_markdown(track_rows, verdicts_))
     return "\n".join(parts)
 
 
@@ -319,6 +323,7 @@ def tracking_verdicts(
     labelled ``pmp`` against ``sqp`` and ``pf``; a claim whose other run is missing is left
     out."""
     out: list[dict[str, Any]] = []
+    who = "" if pmp == "pmp" else f"{pmp}: "  # the claims name the run they judge
     for sc in sorted({s for s, _ in metrics}):
         a = metrics.get((sc, pmp))
         if a is None:
@@ -329,18 +334,18 @@ def tracking_verdicts(
             out.append(
                 {
                     "scenario": sc,
-                    "claim": "tracks like the optimum",
+                    "claim": who + "tracks like the optimum",
                     "holds": bool(ea <= (1 + TRACK_TOL) * eo),
                     "evidence": f"RMS angle error {ea:.3f} vs sqp {eo:.3f} rad "
                     f"(tolerance {TRACK_TOL:.0%})",
                 }
             )
         if pf is not None:
-            out.append(_lower_steering(sc, "lower steering rates than pf", a, pf))
+            out.append(_lower_steering(sc, who + "lower steering rates than pf", a, pf))
             out.append(
                 {
                     "scenario": sc,
-                    "claim": "as safe as pf",
+                    "claim": who + "as safe as pf",
                     "holds": bool(a.r_min >= pf.r_min or a.r_min >= R0),
                     "evidence": f"min r_i {a.r_min:.3f} vs {pf.r_min:.3f} (r0 = {R0:g})",
                 }
@@ -348,7 +353,7 @@ def tracking_verdicts(
         out.append(
             {
                 "scenario": sc,
-                "claim": "under the module limit",
+                "claim": who + "under the module limit",
                 "holds": bool(a.steer_rate_peak_cmd < STEER_LIMIT),
                 "evidence": f"peak commanded {a.steer_rate_peak_cmd:.2f} rad/s "
                 f"(limit {STEER_LIMIT:g})",
