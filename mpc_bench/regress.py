@@ -32,18 +32,19 @@ compiled tier (:data:`COMPILED`) also ``name[c]`` (``backend=c``) where a C comp
    CPU, so the check is made only against a baseline measured on the same CPU model and core
    count (:func:`same_machine`); on another, the calibrated check alone decides.
 
-Threshold: :data:`DEFAULT_THRESHOLD` = 1.5, what CI runs with.  The measured between-process
-spread (README, "Regression gate") rules out anything near 1.2 for a gate that must never fail
-on unchanged code: against a baseline measured at load 2.4, unchanged code read up to 1.16
-(``pf``) and 1.18 (``sqp-rti[c]``); on the quiet machine right after the final ``--update``,
-``pmp[c]`` read 1.21 in one of three runs.  ``--threshold 1.2`` is the sharper gate for a quiet
-machine and repeated runs (it caught a 1.25× slowdown of numpy ``pmp`` in 13 of 16 runs, of
-``pmp[c]`` in 6 of 16); 1.5 catches slowdowns of about 1.6× and more.
+Thresholds (what CI runs with): :data:`DEFAULT_THRESHOLD` = 1.5 for the calibrated check, whose
+between-process spread (calibrated ratios 0.81-1.13 on unchanged code) rules out anything near
+1.2; :data:`DEFAULT_RELATIVE_THRESHOLD` = 1.25 for the cross-normalised one.  On the quiet
+machine, 20 runs on unchanged code read 0.89-1.15 (cross-normalised) and 11 runs each slowing
+one entry 1.25x read 1.23-1.45 for the slowed entry (README, "Regression gate"), so
+``--relative-threshold 1.2`` separates the two there; the default keeps 9 % of headroom over
+the largest unchanged reading, because a gate that fails on unchanged code blocks every change.
 
-The gate fails (exit 1) when a normalised time exceeds ``baseline × threshold`` or a
-deterministic figure changed: iterations must be equal, closed-loop cost and reach times equal
-within ``RTOL`` (relative) / ``ATOL`` (absolute) — they depend only on floating-point arithmetic,
-which is reproducible on one machine; the tolerance only absorbs BLAS summation-order effects.
+The gate fails (exit 1) when a normalised time exceeds ``baseline × threshold``, a
+cross-normalised ratio exceeds the relative threshold, or a deterministic figure changed:
+iterations must be equal, closed-loop cost and reach times equal within ``RTOL`` (relative) /
+``ATOL`` (absolute) — they depend only on floating-point arithmetic, which is reproducible on
+one machine; the tolerance only absorbs BLAS summation-order effects.
 
 ``MPC_BENCH_TEST_SLOWDOWN="pmp=0.002[,name=x1.25...]"`` is a **test-only** hook: it adds that
 many seconds of busy CPU time to every timed step of the named controller, or with ``xF`` makes
@@ -74,7 +75,7 @@ SCHEMA = 2
 DEFAULT_BASELINE = "results/baseline.json"
 DEFAULT_THRESHOLD = 1.5
 #: threshold of the cross-normalised check (module docstring, step 4)
-DEFAULT_RELATIVE_THRESHOLD = 1.2
+DEFAULT_RELATIVE_THRESHOLD = 1.25
 #: the cross-normalised check needs at least this many entries in both now and the baseline
 MIN_RELATIVE = 3
 WORKLOAD_SCENARIO = "fig4_four_targets"
