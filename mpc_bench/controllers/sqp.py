@@ -416,24 +416,11 @@ class SQPController(Controller):
                 status = "ok"
                 break
         self._U = U
-        info = {
-            "qp_backend": self.backend_name,
-            "hessian": self.hessian,
-            "halvings": halvings,
-            # ∞-norm of ∇J at the returned plan (converged sqp) or at the warm start (rti)
-            "grad_inf": float(np.abs(g).max()),
-        }
-        info.update(_qp_stats(n_qp, 0, qp_iterations, solver_time if timed else math.nan))
-        info["qp_status"] = qp_status
-        return self.plan_result(
-            x0,
-            xdot_d,
-            U,
-            status,
-            it,
-            cost=J,
-            solver_time_s=solver_time if timed else math.nan,
-            info=info,
+        # ∞-norm of ∇J at the returned plan (converged sqp) or at the warm start (rti)
+        info = {"halvings": halvings, "grad_inf": float(np.abs(g).max())}
+        t_qp = solver_time if timed else math.nan
+        return self._finish(
+            x0, xdot_d, U, status, it, J, info, (n_qp, qp_iterations, t_qp, qp_status)
         )
 
     # ---------------------------------------------------------------- step under limits
@@ -579,25 +566,27 @@ class SQPController(Controller):
                 break
         self._U = U
         info = {
-            "qp_backend": self.backend_name,
-            "hessian": self.hessian,
             "halvings": halvings,
             "merit": phi,  # Φ(U) of the returned plan (docs/constraints.md)
             "pred_decrease": pred,  # Δ of the last QP (module docstring)
-            "solver_slack_sum": float(lim.excess(lim.rates_of_plan(x0, U)).sum()),
         }
-        info.update(_qp_stats(n_qp, 0, qp_iterations, solver_time if timed else math.nan))
-        info["qp_status"] = qp_status
-        return self.plan_result(
-            x0,
-            xdot_d,
-            U,
-            status,
-            it,
-            cost=J,
-            solver_time_s=solver_time if timed else math.nan,
-            info=info,
+        t_qp = solver_time if timed else math.nan
+        res = self._finish(
+            x0, xdot_d, U, status, it, J, info, (n_qp, qp_iterations, t_qp, qp_status)
         )
+        # the plan's optimal slack is a record, not part of the step: after the clocks stop
+        res.bookkeeping = partial(_record_slack, lim, x0, U)
+        return res
+
+    def _finish(self, x0, xdot_d, U, status, it, J, info, qp) -> StepResult:
+        """The StepResult of a finished step (plain or constrained): ``info`` plus the backend,
+        the Hessian option and the QP statistics ``qp`` = (QPs, iterations, time, last
+        status)."""
+        n_qp, qp_iterations, t_qp, qp_status = qp
+        info = {"qp_backend": self.backend_name, "hessian": self.hessian, **info}
+        info.update(_qp_stats(n_qp, 0, qp_iterations, t_qp))
+        info["qp_status"] = qp_status
+        return self.plan_result(x0, xdot_d, U, status, it, cost=J, solver_time_s=t_qp, info=info)
 
     def _solve_compiled(self, x0, xdot_d) -> StepResult:
         """One step in compiled C (backend=c), the same iterations as :meth:`_solve`."""
@@ -631,6 +620,11 @@ class SQPRTIController(SQPController):
     name = "sqp-rti"
     description = "SQP real-time iteration: one QP + line search per step on the smoothed cost"
     rti = True
+
+
+def _record_slack(lim, x0, U, res: StepResult) -> None:
+    """``solver_slack_sum``: the optimal slack of the returned plan, Σ max(0, |c| − β̇_max)."""
+    res.info["solver_slack_sum"] = float(lim.excess(lim.rates_of_plan(x0, U)).sum())
 
 
 def _qp_stats(count: int, failures: int, iterations, time_s: float) -> dict:
