@@ -49,9 +49,8 @@ from ..casadi_model import (
     build_fatrop_nlp,
     map_fatrop_status,
 )
-from ..errors import ConfigError
 from .base import Controller, StepResult, shift_plan
-from .ipopt_ import MAX_ITER, TOL_PROFILES, warm_states
+from .ipopt_ import MAX_ITER, tol_profile, warm_states
 from .jit import JitBuild
 
 
@@ -69,11 +68,7 @@ class FatropController(Controller):
         super().__init__(settings, robot)
 
     def _read_settings(self) -> None:
-        profile = str(self.settings.get("tol", "mid"))
-        if profile not in TOL_PROFILES:
-            raise ConfigError(f"setting tol = {profile!r} is not one of: {', '.join(TOL_PROFILES)}")
-        self.tol_profile = profile
-        self.tol = TOL_PROFILES[profile]
+        self.tol_profile, self.tol = tol_profile(self.settings)
 
     def _build(self) -> None:
         self._read_settings()

@@ -54,6 +54,15 @@ TOL_PROFILES: dict[str, float] = {"low": 1e-3, "mid": 1e-6, "high": 1e-9}
 MAX_ITER = 100
 
 
+def tol_profile(settings: dict[str, Any]) -> tuple[str, float]:
+    """(name, tolerance) of the ``tol`` setting (:data:`TOL_PROFILES`), shared by the NLP
+    controllers; an unknown name is a one-line ConfigError."""
+    profile = str(settings.get("tol", "mid"))
+    if profile not in TOL_PROFILES:
+        raise ConfigError(f"setting tol = {profile!r} is not one of: {', '.join(TOL_PROFILES)}")
+    return profile, TOL_PROFILES[profile]
+
+
 def warm_states(problem, X_prev: np.ndarray | None, x0, U_warm) -> np.ndarray:
     """States x_1..x_N of a multiple-shooting warm start: the previous plan's x_2..x_N plus
     f(x_N, u_{N-1}) (eq. 9), or the prediction from x0 under U_warm when there is none."""
@@ -79,11 +88,7 @@ class IpoptController(Controller):
 
     def _read_settings(self) -> None:
         self.shooting = str(self.settings.get("shooting", "multiple"))
-        profile = str(self.settings.get("tol", "mid"))
-        if profile not in TOL_PROFILES:
-            raise ConfigError(f"setting tol = {profile!r} is not one of: {', '.join(TOL_PROFILES)}")
-        self.tol_profile = profile
-        self.tol = TOL_PROFILES[profile]
+        self.tol_profile, self.tol = tol_profile(self.settings)
 
     def _build(self) -> None:
         self._read_settings()
