@@ -175,6 +175,8 @@ def flops_per_iteration(controller: str, cfg: ProblemConfig, C, backend: str = "
       every support, so on most states it does less);
     - ``pmp``: one J and ∇J evaluation (SX ops, :func:`sx_flops`) and the step U ← U − K∇J
       (2 flops per entry of U);
+    - ``sqp`` / ``sqp-rti``, ``backend=c``: the hand count of
+      :func:`mpc_bench.codegen.sqp_hand.flops_per_iteration` (every stage counted as evaluated);
     - ``sqp`` / ``sqp-rti``: J and ∇J, the N stage potential Hessians, the Cholesky
       factorisation of the 2N × 2N Hessian (n³/3) and its two triangular solves (2n²), and one
       J for the first line-search trial; backtracking trials are not counted (a lower bound).
@@ -188,6 +190,10 @@ def flops_per_iteration(controller: str, cfg: ProblemConfig, C, backend: str = "
         from .codegen.pmp_hand import flops_per_iteration as hand_flops
 
         return hand_flops(N, len(C), cfg.potential)
+    if controller in ("sqp", "sqp-rti") and backend == "c":
+        from .codegen.sqp_hand import flops_per_iteration as sqp_hand_flops
+
+        return sqp_hand_flops(N, len(C))
     x0, xd, U = ca.SX.sym("x0", 4), ca.SX.sym("xdot_d", 2), ca.SX.sym("U", N, 2)
     kind = cfg.potential if controller == "pmp" else "smoothed"
     J = cost_expr(cfg, C, x0, xd, U, kind)

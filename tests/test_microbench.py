@@ -70,4 +70,18 @@ def test_flops_of_the_hand_kernel_are_its_own_count():
     double = flops_per_iteration("pmp", ProblemConfig(N=2 * cfg.N), C, "c")
     assert double == 2 * hand  # linear in N: no N × N products
     assert flops_per_iteration("pmp", cfg.replace(potential="original"), C, "c") < hand
-    assert flops_per_iteration("sqp", cfg, C, "c") == flops_per_iteration("sqp", cfg, C)
+
+
+def test_flops_of_the_sqp_hand_kernel_are_its_own_count():
+    """sqp with backend=c runs the hand kernel: its hand count, cubic in N (the Cholesky
+    factorisation and the mapped Hessian), within 10 % of the count on CasADi's expressions
+    (the same algorithm: the potentials' part differs by how AD and the closed form spell it)."""
+    from mpc_bench.codegen import sqp_hand
+
+    C = cob3().singular_points()
+    cfg = ProblemConfig()
+    hand = flops_per_iteration("sqp", cfg, C, "c")
+    assert hand == flops_per_iteration("sqp-rti", cfg, C, "c")
+    assert hand == sqp_hand.flops_per_iteration(cfg.N, len(C))
+    assert hand == pytest.approx(flops_per_iteration("sqp", cfg, C), rel=0.1)
+    assert sqp_hand.flops_per_iteration(2 * cfg.N, len(C)) > 4 * hand

@@ -1,4 +1,5 @@
-"""``sqp`` / ``sqp-rti`` with ``backend=c`` against the numpy controllers (codegen.sqp_step).
+"""``sqp`` / ``sqp-rti`` with ``backend=c`` (codegen.sqp_hand) against the numpy controllers,
+and the hand-written kernel against the CasADi-generated one (codegen.sqp_step).
 
 The compiled step solves the Newton system by Cholesky, exactly; the numpy reference here uses
 ``qp_backend=quadprog`` (a dense exact solve) so that QP accuracy does not enter, and the default
@@ -93,7 +94,7 @@ def test_a_failed_newton_step_falls_back_to_the_warm_start(robot):
     _, c = _pair("sqp-rti", robot)
     c.step(STATES[1], TARGETS[1])
     warm = np.concatenate([c._U[1:], c._U[-1:]])
-    c._kernel.kernel.inputs[3][...] = -np.eye(32)  # an H_quad no Cholesky factorisation takes
+    c._kernel.kernel.inputs[4][...] = -np.eye(32)  # an H_quad no Cholesky factorisation takes
     res = c.step(STATES[1], TARGETS[1])
     assert res.status == "failed" and "positive definite" in res.info["error"]
     np.testing.assert_array_equal(res.U, warm)
@@ -107,6 +108,50 @@ def test_max_iter_is_reported(robot):
     assert _rel(rc.U, rn.U) <= RTI_RTOL
 
 
+def _casadi_kernel(c):
+    """The CasADi-generated step (codegen.sqp_step) with the constants of controller ``c``."""
+    from mpc_bench.codegen.sqp_step import SQPStepKernel
+    from mpc_bench.controllers import sqp
+
+    return SQPStepKernel(
+        c.cfg,
+        c.eval_problem.C,
+        c._Hq,
+        c._Gp,
+        max_iter=c.max_iter,
+        rti=c.rti,
+        tol=sqp.TOL,
+        armijo_c=sqp.ARMIJO_C,
+        max_halvings=sqp.MAX_HALVINGS,
+        rounding=sqp.ROUNDING,
+    )
+
+
+@pytest.mark.parametrize("name", ["sqp-rti", "sqp"])
+def test_hand_kernel_equals_the_casadi_generated_kernel(robot, name):
+    """The hand-written step (condensed recursions, closed-form potential Hessians, skipped
+    stages) against the step generated from the IPOPT reference's symbolic cost (AD gradient
+    and Hessians), on the same state, ẋ_d and warm start: the same status, iterations and
+    halvings for RTI, with plans to RTI_RTOL; converged ones to the rounding floor (where the
+    stopping test ends, an iteration more or less, is rounding's choice)."""
+    c = build_controller(name, resolve({"backend": "c"}), robot)
+    gen = _casadi_kernel(c)
+    for x0, target in zip(STATES, TARGETS, strict=True):
+        U_prev = np.zeros((c.cfg.N, 2))
+        for _ in range(3):
+            U, J, status, it, halvings, grad_inf, xdot_d = c._kernel(x0, target, U_prev)
+            U_g, J_g, status_g, it_g, halvings_g, grad_inf_g = gen(x0, xdot_d, U_prev)
+            assert status == status_g == "ok"
+            assert J == pytest.approx(J_g, rel=COST_RTOL)
+            if name == "sqp-rti":
+                assert (it, halvings) == (it_g, halvings_g)
+                assert _rel(U, U_g) <= RTI_RTOL
+                assert grad_inf == pytest.approx(grad_inf_g, rel=1e-10)
+            else:
+                assert np.abs(U - U_g).max() <= floor(J_g, c.cfg.r)
+            U_prev = U_g
+
+
 # ---------------------------------------------------------------------------- replay, slow
 def _replay(name: str, scenario: str):
     """Numpy closed loop (exact QP), then every recorded step through the compiled kernel."""
@@ -118,7 +163,9 @@ def _replay(name: str, scenario: str):
     rows = []
     for k in range(len(tr.t)):
         U_prev = tr.U[k - 1] if k else np.zeros_like(tr.U[0])
-        U, J, status, it, _, _ = c._kernel(tr.x0[k], tr.xdot_d[k], U_prev)
+        U, J, status, it, _, _, xdot_d = c._kernel(tr.x0[k], tr.target[k, 1:], U_prev)
+        # hypot: libm against Python, an ulp in the norm and two in the saturated ẋ_d
+        np.testing.assert_array_max_ulp(xdot_d, tr.xdot_d[k], maxulp=2)
         rows.append((U, J, status, it, tr.U[k], tr.cost[k], tr.status[k], tr.iterations[k]))
     return c, rows
 
@@ -126,8 +173,9 @@ def _replay(name: str, scenario: str):
 @pytest.mark.slow
 @pytest.mark.parametrize("scenario", list_scenarios())
 def test_rti_replay_every_step_of_the_shipped_scenarios(scenario):
-    """Measured over the 4200 steps: plans ≤ 7.5e-14 relative (median 2e-16, trap the worst),
-    costs ≤ 1.3e-13, the same status and line-search outcome on every step.  Against the
+    """Measured over the 6200 steps: plans ≤ 8.7e-14 relative (median 2e-16, p99 5.3e-15),
+    costs ≤ 1.1e-12 relative (the largest where J is near 0: within the absolute 1e-12), the
+    same status and line-search outcome on every step.  Against the
     default OSQP backend instead, the plans differ by up to 1.9e-8: OSQP's own accuracy."""
     _, rows = _replay("sqp-rti", scenario)
     for U, J, status, it, U_n, J_n, status_n, it_n in rows:
@@ -139,8 +187,8 @@ def test_rti_replay_every_step_of_the_shipped_scenarios(scenario):
 @pytest.mark.slow
 @pytest.mark.parametrize("scenario", list_scenarios())
 def test_converged_replay_every_step_of_the_shipped_scenarios(scenario):
-    """Measured over the 4200 steps: costs ≤ 2.7e-14 relative; plans ≤ 1.3e-7 relative (p99
-    5e-9), at most 1.8 % of the rounding floor; 30 steps end after a different number of
+    """Measured over the 6200 steps: costs ≤ 3.7e-14 relative; plans ≤ 2.4e-7 relative (p99
+    1.1e-8), at most 2.9 % of the rounding floor; 76 steps end after a different number of
     iterations (the stopping test at the rounding floor), none with another status."""
     c, rows = _replay("sqp", scenario)
     other_count = 0
@@ -157,8 +205,8 @@ def test_converged_replay_every_step_of_the_shipped_scenarios(scenario):
 @pytest.mark.parametrize("scenario", ["fig4_four_targets", "fig5_singular_passes"])
 def test_closed_loops_agree(name, scenario):
     """Both backends in closed loop, numpy with its default OSQP.  Unlike fixed-K ``pmp`` these
-    loops do not amplify rounding.  Measured: sqp-rti states within 3e-13, closed-loop cost
-    within 6e-15 relative; sqp states within 1.4e-8, cost within 2.5e-10 (numpy with quadprog
+    loops do not amplify rounding.  Measured: sqp-rti states within 1.3e-14, closed-loop cost
+    within 6e-16 relative; sqp states within 3.9e-9, cost within 2.8e-10 (numpy with quadprog
     instead of OSQP differs from numpy by as much); reach times equal."""
     # the comparison reads the whole x0 arrays: keep the steps in memory
     a = run_cell(scenario, name, keep_steps=True)

@@ -4,11 +4,14 @@
 - :mod:`.cache`: the private per-user cache and what makes an entry valid;
 - :mod:`.build`: generate, hash, compile or reuse, load (:func:`build_library`);
 - :mod:`.kernel`: one entry point on preallocated buffers (:class:`Kernel`);
+- :mod:`.hand_core`: the hand-written C both hand kernels share (ẋ_d, the cost and its
+  condensed gradient of eq. 16-17, 24, the potentials' support test);
 - :mod:`.pmp_hand`: the whole fixed-step ``pmp`` control step as one hand-written C kernel
-  (ẋ_d, shift, the condensed descent of eq. 16-17, 23-24, the divergence test);
+  (ẋ_d, shift, the condensed descent of eq. 23, the divergence test);
 - :mod:`.pmp_step`: the same descent as one CasADi-generated kernel (the cross-check);
-- :mod:`.sqp_step`: the whole ``sqp`` / ``sqp-rti`` step as one kernel (generated cost
-  pieces and a hand-written C driver: PSD Hessian, Cholesky, Armijo line search);
+- :mod:`.sqp_hand`: the whole ``sqp`` / ``sqp-rti`` step as one hand-written C kernel (ẋ_d,
+  shift, closed-form PSD potential Hessians, mapped Hessian, Cholesky, Armijo line search);
+- :mod:`.sqp_step`: the same step on CasADi-generated cost pieces (the cross-check);
 - :mod:`.timing`: how long a kernel call takes from Python and inside C.
 
 A controller builds its library once (in ``_build``), takes a :class:`Kernel` from it and, every

@@ -38,10 +38,11 @@ search finds no decrease while the predicted one, −∇Jᵀd, is below float64 
 the smoothed cost (the ``potential`` setting is ignored: the original potential has no Hessian at
 r = r0 and is infinite at r = 0).
 
-With ``backend=c`` (``hessian=psd`` only) the whole step is one call of compiled C
-(:mod:`mpc_bench.codegen.sqp_step`): the same iterations with the Newton step from a dense
-Cholesky solve of H d = −∇J instead of a QP backend (there are no constraints); the constants
-above are handed to it, the step result is made here.
+With ``backend=c`` (``hessian=psd`` only) the whole step, ẋ_d included, is one call of
+hand-written C (:mod:`mpc_bench.codegen.sqp_hand`): the same iterations with the Newton step
+from a dense Cholesky solve of H d = −∇J instead of a QP backend (there are no constraints);
+the constants above are handed to it, the step result is made here.  The CasADi-generated
+step of :mod:`mpc_bench.codegen.sqp_step` is its cross-check (tests/test_sqp_compiled.py).
 
 Under limits (``constraints=limits``, docs/constraints.md).  Each QP is in z = (ΔU (2N), s (MN)):
 
@@ -83,10 +84,11 @@ from __future__ import annotations
 
 import math
 from functools import partial
+from typing import Any
 
 import numpy as np
 
-from ..errors import ConfigError
+from ..errors import ConfigError, SolverError
 from ..problem import wrap_fast
 from .base import Controller, StepResult, shift_plan
 from .qp import DEFAULT_BACKEND, StepQP, make_qp_backend, qp_backend_missing
@@ -246,9 +248,9 @@ class SQPController(Controller):
                 "use --set backend=numpy for it"
             )
         # imported here: the numpy backend never needs the code generator
-        from ..codegen.sqp_step import SQPStepKernel
+        from ..codegen.sqp_hand import SQPHandKernel
 
-        return SQPStepKernel(
+        return SQPHandKernel(
             self.cfg,
             self.eval_problem.C,
             self._Hq,
@@ -344,9 +346,31 @@ class SQPController(Controller):
         return J + float(self.eval_problem.potential(Z[:N], "smoothed").sum())
 
     # ---------------------------------------------------------------- step
+    def _step(self, x0, target) -> StepResult:
+        """``backend=c``: one C call does ẋ_d and the whole step (:mod:`.codegen.sqp_hand`);
+        here the inputs are written and the result made.  Otherwise :meth:`Controller._step`."""
+        hk = self._kernel
+        if hk is None:
+            return super()._step(x0, target)
+        hk.x0[:] = x0
+        hk.target[0] = target[0]
+        hk.target[1] = target[1]
+        hk.U_prev[:] = self._U.reshape(-1)  # rows u_k: the kernel's row-major layout
+        if hk.c_function(*hk.c_args):
+            raise SolverError("compiled kernel sqp_hand_step returned an error")
+        J, code, it, halvings, grad_inf, xd0, xd1 = hk.info.tolist()
+        U = hk.U_rows.copy()
+        xdot_d = np.array((xd0, xd1))
+        status = hk.STATUS[int(code)]
+        if status == "failed":
+            err = "Newton step failed (H not positive definite or a non-finite step)"
+            return self._failed(x0, xdot_d, U, int(it), math.nan, err)  # U: the warm start
+        self._U = U
+        info: dict[str, Any] = {"qp_backend": "cholesky (backend=c)", "hessian": self.hessian}
+        info.update(halvings=int(halvings), grad_inf=grad_inf)
+        return self.plan_result(x0, xdot_d, U, status, int(it), cost=J, info=info)
+
     def _solve(self, x0, target, xdot_d) -> StepResult:
-        if self._kernel is not None:
-            return self._solve_compiled(x0, xdot_d)
         if self.limits is not None:
             return self._solve_limits(x0, xdot_d)
         qp = self.qp
@@ -587,19 +611,6 @@ class SQPController(Controller):
         info.update(_qp_stats(n_qp, 0, qp_iterations, t_qp))
         info["qp_status"] = qp_status
         return self.plan_result(x0, xdot_d, U, status, it, cost=J, solver_time_s=t_qp, info=info)
-
-    def _solve_compiled(self, x0, xdot_d) -> StepResult:
-        """One step in compiled C (backend=c), the same iterations as :meth:`_solve`."""
-        kernel = self._kernel
-        assert kernel is not None
-        U, J, status, it, halvings, grad_inf = kernel(x0, xdot_d, self._U)
-        if status == "failed":
-            err = "Newton step failed (H not positive definite or a non-finite step)"
-            return self._failed(x0, xdot_d, shift_plan(self._U), it, math.nan, err)
-        self._U = U
-        info = {"qp_backend": "cholesky (backend=c)", "hessian": self.hessian}
-        info.update(halvings=halvings, grad_inf=grad_inf)
-        return self.plan_result(x0, xdot_d, U, status, it, cost=J, info=info)
 
     def _failed(self, x0, xdot_d, warm, it, solver_time, err, stats=None) -> StepResult:
         self._U = warm
