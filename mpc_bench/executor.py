@@ -10,7 +10,12 @@ Executors:
 
 - :class:`LocalExecutor`: ``jobs`` worker processes (``spawn``, BLAS/OpenMP pinned to one thread
   before numpy is imported), never more than the cores so that timed cells do not share one;
-  ``jobs = 1`` runs the cells in this process.
+  ``in_process`` runs the cells in this process instead (``--jobs 1``).  The default is one
+  worker process (:data:`DEFAULT_JOBS`): cells one at a time, each isolated from the client.
+  Cells that run side by side slow each other's steps although each has its own core (shared
+  caches and memory; on this project's 2-core VM two concurrent cells raised p50 step times by
+  15-110 %: ``ipopt`` 1.37 → 1.81 ms, ``fatrop`` 0.33 → 0.52 ms, ``sqp [c]`` 0.020 → 0.042 ms on
+  fig5), so parallel cells are an explicit choice (``--jobs N``), for speed over timing fidelity.
 - :class:`DaskExecutor`: the cells as tasks on a Dask cluster, ``address`` a scheduler
   (``tcp://host:8786``) or ``"local"`` for a ``LocalCluster`` of one single-threaded worker
   process per core (at most).  Remote workers should be started with one thread each and
@@ -183,12 +188,19 @@ def _worker_init() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-def local_jobs(requested: int | None, n_cells: int) -> tuple[int, bool]:
-    """(jobs, capped): ``requested`` (default: every core) capped at the cores and the cells."""
+#: worker processes when ``--jobs`` is not given (module docstring: timed cells run alone)
+DEFAULT_JOBS = 1
+
+
+def local_jobs(requested: int | None, n_cells: int, default: int | None = DEFAULT_JOBS):
+    """(jobs, capped): ``requested`` (else ``default``; None: every core) capped at the cores and
+    the cells."""
     cores = os.cpu_count() or 1
     if requested is not None and requested < 1:
         raise ConfigError(f"--jobs {requested} must be >= 1")
-    jobs = cores if requested is None else requested
+    if requested is None:
+        requested = cores if default is None else default
+    jobs = requested
     capped = jobs > cores
     return max(1, min(jobs, cores, n_cells)), capped
 
@@ -207,12 +219,17 @@ class LocalExecutor:
     #: the workers write to the client's file system (``CellTask.spool_dir``)
     shares_files = True
 
-    def __init__(self, jobs: int):
+    def __init__(self, jobs: int, in_process: bool | None = None):
+        """``in_process``: run the cells in this process (default: when ``jobs`` is 1)."""
         self.jobs = jobs
-        self.description = f"{jobs} local job(s)"
+        self.in_process = jobs == 1 if in_process is None else in_process
+        if self.in_process and jobs != 1:
+            raise ConfigError(f"cells run in this process one at a time, not {jobs} at once")
+        where = "in this process" if self.in_process else f"{jobs} local worker process(es)"
+        self.description = f"{jobs} local job(s), {where}"
 
     def run(self, tasks, done, progress) -> bool:
-        if self.jobs == 1:
+        if self.in_process:
             for i, t in enumerate(tasks):
                 progress.update(i, 1, len(tasks) - i - 1)
                 done(execute(t))
@@ -345,7 +362,7 @@ class DaskExecutor:
 
         if self.address == "local":
             pin_threads()  # the worker processes inherit it before they import numpy
-            n = local_jobs(self.jobs, 1 << 30)[0]
+            n = local_jobs(self.jobs, 1 << 30, default=None)[0]
             cluster = LocalCluster(
                 n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None
             )

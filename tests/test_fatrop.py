@@ -128,6 +128,35 @@ def test_stage_ordered_layout_and_structure():
     assert st["N"] == CFG.N and st["nx"][1:] == [4] * CFG.N and st["nu"][1:-1] == [2] * (CFG.N - 1)
 
 
+def test_nlp_problem_merges_subexpressions_without_changing_a_number():
+    """casadi_model.nlp_problem: the cse'd f, its gradient and its Hessian evaluate fewer SX
+    instructions than the cost as built; f is the same bit for bit (the same operations), its
+    derivatives the same to rounding (reverse mode sums a merged node's adjoints in another
+    order: measured 1 ulp here)."""
+    import casadi as ca
+
+    x, p = ca.SX.sym("x", 2), ca.SX.sym("p")
+    a = ca.sin(x[0] * p) + x[1]
+    f_raw = ca.sin(x[0] * p) * ca.sin(x[0] * p) + a * a  # sin(x0 p) built three times
+    prob = casadi_model.nlp_problem(x, p, f_raw, x[0] - x[1])
+    rng = np.random.default_rng(3)
+    for f_expr, name in ((f_raw, "raw"), (prob["f"], "cse")):
+        H = ca.hessian(f_expr, x)[0]
+        fn = ca.Function(name, [x, p], [f_expr, ca.gradient(f_expr, x), H])
+        if name == "raw":
+            raw, n_raw = fn, fn.n_instructions()
+        else:
+            assert fn.n_instructions() < n_raw
+            for _ in range(20):
+                xv, pv = rng.normal(size=2), rng.normal()
+                (f_a, *d_a), (f_b, *d_b) = raw(xv, pv), fn(xv, pv)
+                assert float(f_b) == float(f_a)
+                for a_, b_ in zip(d_a, d_b, strict=True):
+                    np.testing.assert_allclose(
+                        np.asarray(b_), np.asarray(a_), rtol=1e-14, atol=1e-15
+                    )
+
+
 def test_fatrop_warm_start_by_shift():
     warm, cold = FatropController(SETTINGS, ROBOT), FatropController(SETTINGS, ROBOT)
     n_warm = n_cold = 0

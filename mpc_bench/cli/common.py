@@ -57,8 +57,9 @@ def add_executor_arguments(p, what: str = "cells") -> None:
         "--jobs",
         type=int,
         default=None,
-        help=f"parallel local {what}, at most the number of cores (default: every core); 1 runs "
-        "them in this process",
+        help=f"parallel local {what}, at most the number of cores; 1 runs them in this process "
+        f"(default: one worker process, {what} one at a time, so that no timed cell carries "
+        "another's load)",
     )
     p.add_argument(
         "--dask",
@@ -82,7 +83,8 @@ def make_executor(args, n_cells: int):
     jobs, capped = local_jobs(args.jobs, max(1, n_cells))
     if capped:
         warn(f"--jobs {args.jobs} capped at {jobs} (never more timed cells than cores)")
-    return LocalExecutor(jobs)
+    # --jobs 1: in this process; the default: one worker process (a crashing cell is isolated)
+    return LocalExecutor(jobs, in_process=args.jobs == 1)
 
 
 class ProgressBar:
