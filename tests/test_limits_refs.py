@@ -278,3 +278,19 @@ def test_variant_table_and_potentials_verdict():
     assert "unsafe" in vs["fatrop"]["evidence"]
     # without a cell of the variant, no section
     assert report.variant_sections(done[:1]) == []
+
+
+def test_constrained_fatrop_is_called_on_buffers_and_reads_stats_after_the_clocks():
+    """The constrained fatrop step calls its solver through a SolverCall (fixed row bounds
+    written once), as the plain one: the solver time is that call's wall time, and the
+    iterations come from stats() in the bookkeeping, after the timed region."""
+    c = build_controller("fatrop", SETTINGS, ROBOT)
+    call = c._call_limits
+    np.testing.assert_array_equal(call.lbg, c.nlp_limits.lbg)
+    np.testing.assert_array_equal(call.ubg, c.nlp_limits.ubg)
+    x0, target = _cases(1)[0]
+    res = c.step(x0, target)
+    assert res.status == "ok" and res.bookkeeping is None
+    assert res.solver_time_s == call.wall_time_s <= res.wall_time_s
+    assert res.iterations == call.stats()["iter_count"] > 0
+    assert res.info["solver_slack_sum"] >= 0.0

@@ -15,8 +15,8 @@ iterate (measured: a NaN start came back as status 0 with NaN), so a non-finite 
 failed step whatever the code says.  On a failed step (or an exception inside CasADi) the step
 returns the shifted previous plan, which also becomes the next warm start, as ``ipopt`` does.
 The solver is called on numpy buffers allocated once, as ``ipopt``'s
-(:class:`mpc_bench.casadi_model.SolverCall`); ``solver_time_s`` is the wall time of that call,
-fatrop's own ``time_total`` is in ``info``.
+(:class:`mpc_bench.casadi_model.SolverCall`), in the constrained variant too; ``solver_time_s``
+is the wall time of that call, fatrop's own ``time_total`` is in ``info``.
 
 With ``constraints = limits`` (docs/constraints.md) a separate NLP and step are used
 (:func:`mpc_bench.casadi_model.build_fatrop_limits_nlp`, :meth:`FatropController._solve_limits`):
@@ -41,7 +41,6 @@ import numpy as np
 
 from ..casadi_model import (
     CALL_OPTIONS,
-    N_PARAM,
     SolverCall,
     StageLimitsNLP,
     StageNLP,
@@ -113,24 +112,7 @@ class FatropController(Controller):
         self._w0_rows[:, 2:] = X_warm
         call.p[:4] = x0
         call.p[4:] = xdot_d
-        raw: Any = "unknown"
-        iters, t_solver, t_fatrop, solved, book = 0, math.nan, math.nan, False, None
-        if not np.isfinite(call.p).all():  # p = (x0, xdot_d)
-            raw = "not solved: non-finite x0 or xdot_d"
-        else:
-            try:
-                if call():
-                    # success is fatrop's 0; iterations and fatrop's own time are records,
-                    # read after the clocks stop
-                    raw, book = 0, self._read_stats
-                else:
-                    stats = call.stats()
-                    raw = stats.get("return_status", "unknown")
-                    iters = int(stats.get("iter_count", 0))
-                    t_fatrop = float(stats.get("fatrop", {}).get("time_total", math.nan))
-                t_solver, solved = call.wall_time_s, True
-            except Exception as exc:  # a solver failure is a recorded step
-                raw = f"exception: {type(exc).__name__}: {exc}"
+        raw, iters, t_solver, t_fatrop, solved, book = self._run(call)
         status = map_fatrop_status(raw)
         U = X = None
         if solved and status != "failed":
@@ -152,10 +134,33 @@ class FatropController(Controller):
             x0, xdot_d, U, status, iters, solver_time_s=t_solver, info=info, bookkeeping=book
         )
 
+    def _run(self, call: SolverCall) -> tuple[Any, int, float, float, bool, Any]:
+        """Solve from the call's inputs: (raw status, iterations, solver wall time [s], fatrop's
+        time [s], solved, bookkeeping).  Success is fatrop's 0; its iterations and own time are
+        records, read after the clocks stop (the bookkeeping); a failure's are read here.  A
+        non-finite p is not solved; an exception inside CasADi is a recorded step."""
+        raw: Any = "unknown"
+        iters, t_solver, t_fatrop, solved, book = 0, math.nan, math.nan, False, None
+        if not np.isfinite(call.p).all():  # p = (x0, xdot_d)
+            return "not solved: non-finite x0 or xdot_d", iters, t_solver, t_fatrop, solved, book
+        self._last_call = call  # the one _read_stats reads
+        try:
+            if call():
+                raw, book = 0, self._read_stats
+            else:
+                stats = call.stats()
+                raw = stats.get("return_status", "unknown")
+                iters = int(stats.get("iter_count", 0))
+                t_fatrop = float(stats.get("fatrop", {}).get("time_total", math.nan))
+            t_solver, solved = call.wall_time_s, True
+        except Exception as exc:  # a solver failure is a recorded step
+            raw = f"exception: {type(exc).__name__}: {exc}"
+        return raw, iters, t_solver, t_fatrop, solved, book
+
     def _read_stats(self, res: StepResult) -> None:
         """The records of a successful solve (StepResult.bookkeeping): iterations, fatrop's
-        own time."""
-        stats = self._call.stats()
+        own time, from the last call made (plain or constrained NLP)."""
+        stats = self._last_call.stats()
         res.iterations = int(stats.get("iter_count", 0))
         res.info["fatrop_time_s"] = float(stats.get("fatrop", {}).get("time_total", math.nan))
 
@@ -170,12 +175,15 @@ class FatropController(Controller):
             self.limits,
             self.tol,
             max_iter=MAX_ITER,
-            options=self._extra_options,
+            options={**CALL_OPTIONS, **self._extra_options},
         )
 
     def _take_limits_nlp(self, nlp: StageLimitsNLP) -> None:
         self.nlp_limits = nlp
-        self._p = np.empty(N_PARAM)
+        # on buffers allocated once, as the plain NLP; its row bounds are fixed: written once
+        self._call_limits = SolverCall(nlp.solver)
+        self._call_limits.lbg[:] = nlp.lbg
+        self._call_limits.ubg[:] = nlp.ubg
 
     def _solve_limits(self, x0, xdot_d) -> StepResult:
         """One step on the constrained NLP: the plain step's warm start (shifted plan and
@@ -187,28 +195,15 @@ class FatropController(Controller):
         U_warm = shift_plan(self._U)
         X_warm = warm_states(self.eval_problem, self._X, x0, U_warm)
         S_warm = limits.excess(limits.rates(X_warm)) if self._S is None else shift_plan(self._S)
-        self._p[:4] = x0
-        self._p[4:] = xdot_d
-        raw: Any = "unknown"
-        iters, t_solver, t_fatrop, sol = 0, math.nan, math.nan, None
-        if not (np.isfinite(x0).all() and np.isfinite(xdot_d).all()):
-            raw = "not solved: non-finite x0 or xdot_d"
-        else:
-            try:
-                sol = nlp.solver(
-                    x0=nlp.pack(U_warm, X_warm, S_warm), p=self._p, lbg=nlp.lbg, ubg=nlp.ubg
-                )
-                stats = nlp.solver.stats()
-                raw = stats.get("return_status", "unknown")
-                iters = int(stats.get("iter_count", 0))
-                t_solver = float(stats.get("t_wall_total", math.nan))
-                t_fatrop = float(stats.get("fatrop", {}).get("time_total", math.nan))
-            except Exception as exc:  # a solver failure is a recorded step
-                raw = f"exception: {type(exc).__name__}: {exc}"
+        call = self._call_limits
+        call.x0[:] = nlp.pack(U_warm, X_warm, S_warm)
+        call.p[:4] = x0
+        call.p[4:] = xdot_d
+        raw, iters, t_solver, t_fatrop, solved, book = self._run(call)
         status = map_fatrop_status(raw)
         U = X = S = None
-        if sol is not None and status != "failed":
-            w = np.asarray(sol["x"], dtype=float).ravel()
+        if solved and status != "failed":
+            w = call.x
             if np.isfinite(w).all():
                 U, X, S = nlp.unpack(w)
                 # an interior point ends a hair outside its bounds: the plan is put back in
@@ -229,7 +224,9 @@ class FatropController(Controller):
             self._X, self._S = X, S
             info["solver_slack_sum"] = float(S.sum())
         self._U = U
-        return self.plan_result(x0, xdot_d, U, status, iters, solver_time_s=t_solver, info=info)
+        return self.plan_result(
+            x0, xdot_d, U, status, iters, solver_time_s=t_solver, info=info, bookkeeping=book
+        )
 
 
 class FatropJitController(JitBuild, FatropController):
