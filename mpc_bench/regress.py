@@ -32,6 +32,14 @@ compiled tier (:data:`COMPILED`) also ``name[c]`` (``backend=c``) where a C comp
    CPU, so the check is made only against a baseline measured on the same CPU model and core
    count (:func:`same_machine`); on another, the calibrated check alone decides.
 
+5. the whole measurement runs in ``--processes`` (:data:`PROCESSES`) fresh processes one after
+   the other (:func:`measure_processes`): what one process measures depends on where its code
+   and data landed in memory, and between processes an entry's relative time varied by about
+   ±10 % on unchanged code.  The calibrated check takes the median over the processes; the
+   cross-normalised one forms each entry's relative time within each process (whose entries
+   were measured interleaved) and takes the median of those, in the baseline as in the run
+   (:func:`relative_ratios`).  The deterministic figures must agree between the processes.
+
 Thresholds (what CI runs with): :data:`DEFAULT_THRESHOLD` = 1.5 for the calibrated check, whose
 between-process spread (calibrated ratios 0.81-1.13 on unchanged code) rules out anything near
 1.2; :data:`DEFAULT_RELATIVE_THRESHOLD` = 1.25 for the cross-normalised one.  On the quiet
@@ -71,7 +79,7 @@ import numpy as np
 from . import io
 from .errors import BaselineError, ConfigError, GateFailed, MpcBenchError
 
-SCHEMA = 2
+SCHEMA = 3
 DEFAULT_BASELINE = "results/baseline.json"
 DEFAULT_THRESHOLD = 1.5
 #: threshold of the cross-normalised check (module docstring, step 4)
@@ -81,6 +89,8 @@ MIN_RELATIVE = 3
 WORKLOAD_SCENARIO = "fig4_four_targets"
 STATE_STRIDE = 5  #: replay every 5th state of the closed loop (500 steps -> 100 states)
 ROUNDS = 7  #: timed replay rounds (after one warm-up round)
+#: measuring processes per gate run (module docstring, step 5); ``--processes`` sets it
+PROCESSES = 3
 CHUNK = 10  #: controller steps between two calibration chunks
 CAL_UNITS = 5  #: calibration units per calibration chunk (the first one is a warm-up)
 RTOL = 1e-6  #: relative tolerance of closed-loop cost and reach times
@@ -177,6 +187,8 @@ class BaselineEntry:
 
     norm_time_median: float  #: median step CPU time / median calibration CPU time [1]
     step_cpu_s: float  #: mean over states of the median over rounds of the step CPU time [s]
+    #: ``step_cpu_s`` of each measuring process, in the order they ran [s]
+    step_cpu_runs_s: tuple[float, ...]
     step_median_s: float  #: median step wall time of the replay [s]
     calibration_median_s: float  #: median CPU time of one calibration unit [s]
     timed_steps: int  #: controller steps timed
@@ -309,12 +321,75 @@ def measure_entries(
         out[e.name] = BaselineEntry(
             norm_time_median=step_cpu / statistics.median(e.cal),
             step_cpu_s=step_cpu,
+            step_cpu_runs_s=(step_cpu,),
             step_median_s=statistics.median(e.steps),
             calibration_median_s=statistics.median(e.cal),
             timed_steps=len(e.steps),
             **e.figures,
         )
     return out
+
+
+def measure_processes(
+    names: list[str], slowdowns: dict[str, Slowdown] | None = None, processes: int = PROCESSES
+) -> tuple[dict[str, BaselineEntry], list[str]]:
+    """:func:`measure_entries` in ``processes`` fresh processes, one after the other (module
+    docstring, step 5), combined by :func:`combine_runs`: (entries, the entries whose
+    deterministic figures differed between processes).  ``processes = 1`` measures in this
+    process."""
+    if int(processes) != processes or processes < 1:
+        raise ConfigError(f"--processes {processes} must be an integer >= 1")
+    if processes == 1:
+        return combine_runs([measure_entries(names, slowdowns)])
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from .executor import LocalExecutor, _worker_init
+
+    runs = []
+    for _ in range(int(processes)):
+        # a pool of one worker per run: every measurement starts in a new process
+        ex = ProcessPoolExecutor(
+            max_workers=1, mp_context=mp.get_context("spawn"), initializer=_worker_init
+        )
+        try:
+            runs.append(ex.submit(measure_entries, names, slowdowns).result())
+        except BaseException:
+            LocalExecutor._end_pool(ex)  # Ctrl-C or a raise: the worker goes too
+            raise
+        ex.shutdown(wait=True)
+    return combine_runs(runs)
+
+
+_FIGURES = ("iterations", "closed_loop_cost", "reach_times_s", "success")
+
+
+def combine_runs(
+    runs: list[dict[str, BaselineEntry]],
+) -> tuple[dict[str, BaselineEntry], list[str]]:
+    """One entry per controller from the runs of several processes: the medians over them of
+    the calibrated time, the step CPU time, the step wall time and the calibration time; every
+    run's step CPU time (``step_cpu_runs_s``, what the cross-normalised check uses); the
+    deterministic figures of the first run, and the names whose figures differ between runs
+    (the same code on the same machine must reproduce them)."""
+    import dataclasses
+
+    out, differ = {}, []
+    for n in runs[0]:
+        es = [r[n] for r in runs]
+        first = es[0]
+        if any(any(getattr(e, f) != getattr(first, f) for f in _FIGURES) for e in es[1:]):
+            differ.append(n)
+        out[n] = dataclasses.replace(
+            first,
+            norm_time_median=statistics.median(e.norm_time_median for e in es),
+            step_cpu_s=statistics.median(e.step_cpu_s for e in es),
+            step_cpu_runs_s=tuple(e.step_cpu_s for e in es),
+            step_median_s=statistics.median(e.step_median_s for e in es),
+            calibration_median_s=statistics.median(e.calibration_median_s for e in es),
+            timed_steps=sum(e.timed_steps for e in es),
+        )
+    return out, differ
 
 
 def relative_ratios(
@@ -325,20 +400,30 @@ def relative_ratios(
 
     Only entries in both are used, and only when there are at least :data:`MIN_RELATIVE` of
     them.  Leaving an entry out of its own normaliser makes a slowdown of one controller by F
-    read as exactly F."""
+    read as exactly F.  With several measuring processes the relative time is formed within
+    each process (whose entries were measured interleaved) and the median over the processes
+    is taken, on both sides (:func:`_relative_logs`)."""
     common = [n for n in now if n in base]
     if len(common) < MIN_RELATIVE:
         return {}
-    log_now = {n: math.log(now[n].step_cpu_s) for n in common}
-    log_base = {n: math.log(base[n].step_cpu_s) for n in common}
-    sum_now, sum_base = sum(log_now.values()), sum(log_base.values())
+    r_now, r_base = _relative_logs(now, common), _relative_logs(base, common)
+    return {n: math.exp(r_now[n] - r_base[n]) for n in common}
+
+
+def _relative_logs(entries: dict[str, BaselineEntry], common: list[str]) -> dict[str, float]:
+    """Per entry of ``common``: the median over measuring processes of log(its step CPU time)
+    minus the mean log of the other entries' in the same process.  Process p of every entry is
+    its p-th run (a baseline written for all entries at once, as ``--update`` does); runs
+    beyond the shortest entry's are left out."""
     k = len(common) - 1
-    return {
-        n: math.exp(
-            (log_now[n] - (sum_now - log_now[n]) / k) - (log_base[n] - (sum_base - log_base[n]) / k)
-        )
-        for n in common
-    }
+    runs = min(len(entries[n].step_cpu_runs_s) for n in common)
+    by_entry: dict[str, list[float]] = {n: [] for n in common}
+    for p in range(runs):
+        logs = {n: math.log(entries[n].step_cpu_runs_s[p]) for n in common}
+        total = sum(logs.values())
+        for n in common:
+            by_entry[n].append(logs[n] - (total - logs[n]) / k)
+    return {n: statistics.median(v) for n, v in by_entry.items()}
 
 
 def _close(a, b) -> bool:
@@ -437,6 +522,7 @@ def workload() -> dict[str, Any]:
         "scenario": WORKLOAD_SCENARIO,
         "state_stride": STATE_STRIDE,
         "rounds": ROUNDS,
+        "processes": "medians over separate measuring processes (relative: within each)",
         "chunk": CHUNK,
         "calibration_units_per_chunk": CAL_UNITS,
         "statistic": "mean over states of the median over rounds / calibration median",
@@ -506,6 +592,12 @@ def load_baseline(path: Path) -> Baseline:
                 raise BaselineError(
                     f"{where}: controllers.{n}.{k} = {v} must be a finite number > 0; {REBUILD}"
                 )
+        runs = entry.step_cpu_runs_s
+        if not runs or not all(math.isfinite(v) and v > 0 for v in runs):
+            raise BaselineError(
+                f"{where}: controllers.{n}.step_cpu_runs_s = {list(runs)} must hold finite "
+                f"numbers > 0; {REBUILD}"
+            )
         if entry.timed_steps < 1 or entry.iterations < 0:
             raise BaselineError(
                 f"{where}: controllers.{n} has timed_steps {entry.timed_steps} and iterations "
@@ -558,8 +650,10 @@ def run_gate(
     update: bool = False,
     slowdown: dict[str, Slowdown] | None = None,
     relative_threshold: float = DEFAULT_RELATIVE_THRESHOLD,
+    processes: int = PROCESSES,
 ) -> GateResult:
-    """Measure the workload of every controller and compare (or with ``update``, rewrite)."""
+    """Measure the workload of every controller in ``processes`` processes and compare (or
+    with ``update``, rewrite)."""
     import dataclasses
 
     if not (threshold > 1.0 and math.isfinite(threshold)):
@@ -571,8 +665,13 @@ def run_gate(
         check_covers(base, names, baseline)  # fail closed before minutes of measuring
     slow = slowdown or {}
     t0 = time.perf_counter()
-    now = measure_entries(names, slow)
+    now, differ = measure_processes(names, slow, processes)
     elapsed = time.perf_counter() - t0
+    if update and differ:
+        raise GateFailed(
+            f"the deterministic figures of {', '.join(differ)} differed between the measuring "
+            "processes: no baseline written"
+        )
     if update:
         old: dict[str, BaselineEntry] = {}
         if baseline.is_file():
@@ -601,4 +700,6 @@ def run_gate(
             if b is None
             else compare_entry(e, b, threshold, rel.get(n), relative_threshold)
         )
+        if n in differ:
+            problems[n].append("deterministic figures differ between the measuring processes")
     return GateResult(now, entries, problems, elapsed, rel)

@@ -31,6 +31,7 @@ def _entry(**kw):
     e = {
         "norm_time_median": 10.0,
         "step_cpu_s": 1e-3,
+        "step_cpu_runs_s": [1e-3],
         "step_median_s": 1e-3,
         "calibration_median_s": 1e-4,
         "timed_steps": 500,
@@ -58,6 +59,8 @@ def _with_entry(**kw):
 BASELINE_CASES = [
     ("nan_norm_time", json.dumps(_with_entry(norm_time_median=None)), 2, "norm_time_median"),
     ("negative_norm_time", json.dumps(_with_entry(norm_time_median=-1.0)), 2, "> 0"),
+    ("no_process_runs", json.dumps(_with_entry(step_cpu_runs_s=[])), 2, "step_cpu_runs_s"),
+    ("negative_run", json.dumps(_with_entry(step_cpu_runs_s=[1e-3, -1.0])), 2, "step_cpu_runs_s"),
     ("zero_norm_time", json.dumps(_with_entry(norm_time_median=0)), 2, "norm_time_median"),
     ("nan_calibration", json.dumps(_with_entry(calibration_median_s=None)), 2, "calibration"),
     ("string_number", json.dumps(_with_entry(iterations="many")), 2, "iterations"),
@@ -97,7 +100,7 @@ def test_bad_baseline_fails_closed(tmp_path, capsys, text, status, words):
         path.write_bytes(b'{"schema": 1, "x": "\xff\xfe"}')
     else:
         path.write_text(text)
-    rc = main(["regress", "--baseline", str(path), "--controllers", "pmp"])
+    rc = main(["regress", "--baseline", str(path), "--controllers", "pmp", "--processes", "1"])
     line = one_line(capsys)
     assert rc == status, line
     assert words in line and str(path) in line
@@ -467,7 +470,9 @@ def test_baseline_without_compiled_entry_fails_closed(tmp_path, capsys):
     # a baseline from before the compiled tier was gated has no pmp[c]: fail, say how to add it
     path = tmp_path / "baseline.json"
     path.write_text(json.dumps(_baseline()))
-    rc = main(["regress", "--baseline", str(path), "--controllers", "pmp,pmp[c]"])
+    rc = main(
+        ["regress", "--baseline", str(path), "--controllers", "pmp,pmp[c]", "--processes", "1"]
+    )
     line = one_line(capsys)
     assert rc == 1, line
     assert "no entry for pmp[c]" in line and "regress --update --controllers pmp[c]" in line

@@ -20,6 +20,7 @@ from mpc_bench.regress import (
     SLOWDOWN_ENV,
     BaselineEntry,
     Slowdown,
+    combine_runs,
     compare_entry,
     gate_entries,
     parse_slowdown,
@@ -35,7 +36,8 @@ needs_cc = pytest.mark.skipif(not compiler_status()[0], reason="no usable C comp
 @pytest.fixture(scope="module")
 def baseline(tmp_path_factory):
     path = tmp_path_factory.mktemp("regress") / "baseline.json"
-    assert main(["regress", "--update", "--baseline", str(path), "--controllers", "pmp"]) == 0
+    argv = ["regress", "--update", "--baseline", str(path), "--controllers", "pmp"]
+    assert main([*argv, "--processes", "2"]) == 0
     return path
 
 
@@ -47,6 +49,9 @@ def test_update_writes_every_figure(baseline):
     data = json.loads(baseline.read_text())
     e = data["controllers"]["pmp"]
     assert e["norm_time_median"] > 0
+    # two measuring processes: both step times kept, the entry's the median (of two: the mean)
+    assert len(e["step_cpu_runs_s"]) == 2 and all(t > 0 for t in e["step_cpu_runs_s"])
+    assert e["step_cpu_s"] == pytest.approx(sum(e["step_cpu_runs_s"]) / 2)
     assert e["iterations"] > 0 and e["closed_loop_cost"] > 0
     assert isinstance(e["reach_times_s"], list)
     assert "packages" in data["environment"]
@@ -55,7 +60,10 @@ def test_update_writes_every_figure(baseline):
 
 @pytest.mark.slow
 def test_unchanged_code_passes(baseline, capsys):
-    assert main(["regress", "--baseline", str(baseline), "--controllers", "pmp"]) == 0
+    assert (
+        main(["regress", "--baseline", str(baseline), "--controllers", "pmp", "--processes", "1"])
+        == 0
+    )
     assert "regress: ok" in capsys.readouterr().out
 
 
@@ -63,7 +71,10 @@ def test_unchanged_code_passes(baseline, capsys):
 def test_slowdown_fails_the_gate(baseline, monkeypatch, capsys):
     # pmp steps take ~0.35 ms here; +2 ms of busy-wait is ~6× its median step
     monkeypatch.setenv(SLOWDOWN_ENV, "pmp=0.002")
-    assert main(["regress", "--baseline", str(baseline), "--controllers", "pmp"]) == 1
+    assert (
+        main(["regress", "--baseline", str(baseline), "--controllers", "pmp", "--processes", "1"])
+        == 1
+    )
     out = capsys.readouterr().out
     assert "FAIL" in out and "norm_time_median" in out
 
@@ -74,19 +85,35 @@ def test_changed_deterministic_figure_fails(baseline, tmp_path, capsys):
     data["controllers"]["pmp"]["closed_loop_cost"] *= 1 + 1e-4
     edited = tmp_path / "edited.json"
     edited.write_text(json.dumps(data))
-    assert main(["regress", "--baseline", str(edited), "--controllers", "pmp"]) == 1
+    assert (
+        main(["regress", "--baseline", str(edited), "--controllers", "pmp", "--processes", "1"])
+        == 1
+    )
     assert "closed_loop_cost" in capsys.readouterr().out
 
 
 def test_missing_baseline_is_one_line_exit_2(tmp_path, capsys):
-    rc = main(["regress", "--baseline", str(tmp_path / "nope.json"), "--controllers", "pmp"])
+    rc = main(
+        [
+            "regress",
+            "--baseline",
+            str(tmp_path / "nope.json"),
+            "--controllers",
+            "pmp",
+            "--processes",
+            "1",
+        ]
+    )
     assert rc == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "regress --update" in err[0]
 
 
 def test_unknown_controller_is_one_line_exit_2(baseline, capsys):
-    assert main(["regress", "--baseline", str(baseline), "--controllers", "nope"]) == 2
+    assert (
+        main(["regress", "--baseline", str(baseline), "--controllers", "nope", "--processes", "1"])
+        == 2
+    )
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
 
 
@@ -94,6 +121,7 @@ def test_compare_entry_rules():
     base = BaselineEntry(
         norm_time_median=1.0,
         step_cpu_s=1e-3,
+        step_cpu_runs_s=(1e-3,),
         step_median_s=1e-3,
         calibration_median_s=1e-3,
         timed_steps=500,
@@ -120,7 +148,14 @@ def test_compare_entry_rules():
 
 
 def _cpu(**times):
-    return {n: BaselineEntry(1.0, t, t, 1e-3, 10, 1, 1.0, (), True) for n, t in times.items()}
+    """Entries with these step CPU times: a number (one process) or a tuple (one per process)."""
+    out = {}
+    for n, t in times.items():
+        runs = t if isinstance(t, tuple) else (t,)
+        out[n] = BaselineEntry(
+            1.0, sorted(runs)[len(runs) // 2], runs, 1e-3, 1e-3, 10, 1, 1.0, (), True
+        )
+    return out
 
 
 def test_cross_normalised_check_needs_the_same_cpu():
@@ -142,6 +177,46 @@ def test_relative_ratios_read_a_single_slowdown_exactly():
     # entries in only one of the two are left out; too few in common: no check
     assert set(relative_ratios({**now, "e": now["a"]}, base)) == set("abcd")
     assert relative_ratios(_cpu(a=1e-3, b=1e-3), _cpu(a=1e-3, b=1e-3)) == {}
+
+
+def test_relative_ratios_form_the_ratio_within_each_process():
+    """Several measuring processes: a process that ran on a slower machine slows all of its
+    entries alike and changes no relative time; the median over processes drops one process
+    whose reading of one entry is off."""
+    base = _cpu(a=1e-3, b=2e-4, c=5e-3, d=1e-4)
+    # process 2 ran 1.5x slower throughout, process 3 read b 1.4x high; b is 1.25x slower
+    speed, b_off = (1.0, 1.5, 1.0), (1.0, 1.0, 1.4)
+    now = _cpu(
+        a=tuple(1e-3 * s for s in speed),
+        b=tuple(1.25 * 2e-4 * s * o for s, o in zip(speed, b_off, strict=True)),
+        c=tuple(5e-3 * s for s in speed),
+        d=tuple(1e-4 * s for s in speed),
+    )
+    rel = relative_ratios(now, base)
+    assert rel["b"] == pytest.approx(1.25)
+    assert rel["a"] == pytest.approx(1.25 ** (-1 / 3))
+    # the medians of the raw times instead would mix processes: b's median is not 1.25x
+    assert now["b"].step_cpu_s / base["b"].step_cpu_s != pytest.approx(1.25)
+
+
+def test_combine_runs_takes_medians_and_flags_differing_figures():
+    (e,) = _cpu(a=1e-3).values()
+    runs = [
+        {"a": dataclasses.replace(e, step_cpu_s=t, step_cpu_runs_s=(t,), norm_time_median=t * 1e3)}
+        for t in (3e-3, 1e-3, 2e-3)
+    ]
+    out, differ = combine_runs(runs)
+    assert out["a"].step_cpu_runs_s == (3e-3, 1e-3, 2e-3) and differ == []
+    assert out["a"].step_cpu_s == 2e-3 and out["a"].norm_time_median == pytest.approx(2.0)
+    assert out["a"].timed_steps == 3 * e.timed_steps
+    runs[2]["a"] = dataclasses.replace(runs[2]["a"], iterations=e.iterations + 1)
+    assert combine_runs(runs)[1] == ["a"]
+
+
+def test_processes_must_be_at_least_one(baseline, capsys):
+    argv = ["regress", "--baseline", str(baseline), "--controllers", "pmp", "--processes", "0"]
+    assert main(argv) == 2
+    assert "--processes" in capsys.readouterr().err
 
 
 def test_parse_slowdown():
@@ -177,9 +252,26 @@ def test_default_selection_has_the_compiled_tier():
 def test_compiled_slowdown_fails_the_gate(tmp_path, monkeypatch, capsys):
     # the compiled pmp step takes ~0.1 ms here; +2 ms of busy-wait is ~20× it
     path = tmp_path / "baseline.json"
-    assert main(["regress", "--update", "--baseline", str(path), "--controllers", "pmp[c]"]) == 0
+    assert (
+        main(
+            [
+                "regress",
+                "--update",
+                "--baseline",
+                str(path),
+                "--controllers",
+                "pmp[c]",
+                "--processes",
+                "1",
+            ]
+        )
+        == 0
+    )
     monkeypatch.setenv(SLOWDOWN_ENV, "pmp[c]=0.002")
-    assert main(["regress", "--baseline", str(path), "--controllers", "pmp[c]"]) == 1
+    assert (
+        main(["regress", "--baseline", str(path), "--controllers", "pmp[c]", "--processes", "1"])
+        == 1
+    )
     out = capsys.readouterr().out
     assert "FAIL" in out and "norm_time_median" in out
 
@@ -190,9 +282,25 @@ def test_cross_normalised_check_catches_one_slowed_entry(tmp_path, monkeypatch, 
     fails the cross-normalised check while the others pass it."""
     path = tmp_path / "baseline.json"
     trio = "pmp,sqp-rti,pf"
-    assert main(["regress", "--update", "--baseline", str(path), "--controllers", trio]) == 0
+    assert (
+        main(
+            [
+                "regress",
+                "--update",
+                "--baseline",
+                str(path),
+                "--controllers",
+                trio,
+                "--processes",
+                "1",
+            ]
+        )
+        == 0
+    )
     monkeypatch.setenv(SLOWDOWN_ENV, "pmp=x2")
-    assert main(["regress", "--baseline", str(path), "--controllers", trio]) == 1
+    assert (
+        main(["regress", "--baseline", str(path), "--controllers", trio, "--processes", "1"]) == 1
+    )
     out = capsys.readouterr().out
     lines = {ln.split()[0]: ln for ln in out.splitlines() if ln[:1].isalpha()}
     assert "relative to the other entries" in lines["pmp"]

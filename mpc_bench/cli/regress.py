@@ -10,7 +10,12 @@ from .. import tables
 
 
 def add_arguments(p) -> None:
-    from ..regress import DEFAULT_BASELINE, DEFAULT_RELATIVE_THRESHOLD, DEFAULT_THRESHOLD
+    from ..regress import (
+        DEFAULT_BASELINE,
+        DEFAULT_RELATIVE_THRESHOLD,
+        DEFAULT_THRESHOLD,
+        PROCESSES,
+    )
 
     p.add_argument(
         "--baseline",
@@ -38,6 +43,13 @@ def add_arguments(p) -> None:
         default=None,
         help="comma-separated controllers (default: every available one)",
     )
+    p.add_argument(
+        "--processes",
+        type=int,
+        default=PROCESSES,
+        help="measure in this many fresh processes, one after the other, and take medians "
+        f"(default {PROCESSES}; 1 measures in this process)",
+    )
 
 
 def main(args) -> int:
@@ -51,6 +63,7 @@ def main(args) -> int:
         update=args.update,
         slowdown=parse_slowdown(os.environ.get(SLOWDOWN_ENV)),
         relative_threshold=args.relative_threshold,
+        processes=args.processes,
     )
     header = ["controller", "norm time", "baseline", "ratio", "relative", "step p50 [ms]"]
     header += ["iterations"]
