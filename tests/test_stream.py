@@ -137,7 +137,10 @@ def test_a_local_worker_spools_the_trace_into_the_cell_folder(tmp_path):
 def test_memory_of_a_streamed_run_does_not_grow_with_its_length(monkeypatch, tmp_path):
     """tracemalloc peak of a tracking run and write_run, 200 against 800 steps of pf, with
     small chunks so that both lengths span many of them.  Before the streaming, the longer
-    run peaked ~60 KiB higher (the set points, ~15 floats per step); now within 16 KiB.
+    run peaked ~60 KiB higher (the set points, ~15 floats per step); now within 16 KiB when
+    run alone, up to 16.4 KiB inside the whole suite (other tests' objects change what the
+    allocator's free lists hold), so the bound is 24 KiB: far below the 60 KiB of a run that
+    keeps its set points or steps.
 
     CPython keeps up to 2000 freed tuples of each size for reuse; the plant loop adds one
     a step until that cap (tuples built from generators), which tracemalloc counts as
@@ -174,4 +177,4 @@ def test_memory_of_a_streamed_run_does_not_grow_with_its_length(monkeypatch, tmp
         short, long = peak(4.0), peak(16.0)
     finally:
         gc.enable()
-    assert long - short < 16 * 1024, (short, long)
+    assert long - short < 24 * 1024, (short, long)
