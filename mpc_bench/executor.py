@@ -225,8 +225,11 @@ class LocalExecutor:
         self.in_process = jobs == 1 if in_process is None else in_process
         if self.in_process and jobs != 1:
             raise ConfigError(f"cells run in this process one at a time, not {jobs} at once")
-        where = "in this process" if self.in_process else f"{jobs} local worker process(es)"
-        self.description = f"{jobs} local job(s), {where}"
+        self.description = (
+            "one cell at a time in this process"
+            if self.in_process
+            else f"{jobs} local worker process{'es' if jobs > 1 else ''}"
+        )
 
     def run(self, tasks, done, progress) -> bool:
         if self.in_process:
