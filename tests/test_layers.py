@@ -36,7 +36,7 @@ LOWER_LAYERS: list[tuple[str, ...]] = [
     ("codegen.build",),
     ("codegen", "codegen.timing"),
     ("codegen.hand_core",),  # the hand kernels' shared C: ẋ_d, cost and condensed gradient
-    ("codegen.pmp_step", "codegen.pmp_hand", "codegen.sqp_step", "codegen.sqp_hand"),
+    ("codegen.pmp_step", "codegen.pmp_hand", "codegen.sqp_hand"),
     ("controllers.qp.base",),
     ("controllers.qp.osqp_", "controllers.qp.qpsolvers_"),
     ("controllers.qp",),

@@ -33,6 +33,13 @@ from mpc_bench.regress import (
 needs_cc = pytest.mark.skipif(not compiler_status()[0], reason="no usable C compiler")
 
 
+def gate(*argv: str) -> int:
+    """`mpc-bench regress ARGV` measured in this process (``--processes 1``): the tests check
+    the gate's logic; tests/test_regress.py::test_update_writes_every_figure runs two
+    processes."""
+    return main(["regress", *argv, "--processes", "1"])
+
+
 @pytest.fixture(scope="module")
 def baseline(tmp_path_factory):
     path = tmp_path_factory.mktemp("regress") / "baseline.json"
@@ -60,10 +67,7 @@ def test_update_writes_every_figure(baseline):
 
 @pytest.mark.slow
 def test_unchanged_code_passes(baseline, capsys):
-    assert (
-        main(["regress", "--baseline", str(baseline), "--controllers", "pmp", "--processes", "1"])
-        == 0
-    )
+    assert gate("--baseline", str(baseline), "--controllers", "pmp") == 0
     assert "regress: ok" in capsys.readouterr().out
 
 
@@ -71,10 +75,7 @@ def test_unchanged_code_passes(baseline, capsys):
 def test_slowdown_fails_the_gate(baseline, monkeypatch, capsys):
     # pmp steps take ~0.35 ms here; +2 ms of busy-wait is ~6× its median step
     monkeypatch.setenv(SLOWDOWN_ENV, "pmp=0.002")
-    assert (
-        main(["regress", "--baseline", str(baseline), "--controllers", "pmp", "--processes", "1"])
-        == 1
-    )
+    assert gate("--baseline", str(baseline), "--controllers", "pmp") == 1
     out = capsys.readouterr().out
     assert "FAIL" in out and "norm_time_median" in out
 
@@ -85,35 +86,19 @@ def test_changed_deterministic_figure_fails(baseline, tmp_path, capsys):
     data["controllers"]["pmp"]["closed_loop_cost"] *= 1 + 1e-4
     edited = tmp_path / "edited.json"
     edited.write_text(json.dumps(data))
-    assert (
-        main(["regress", "--baseline", str(edited), "--controllers", "pmp", "--processes", "1"])
-        == 1
-    )
+    assert gate("--baseline", str(edited), "--controllers", "pmp") == 1
     assert "closed_loop_cost" in capsys.readouterr().out
 
 
 def test_missing_baseline_is_one_line_exit_2(tmp_path, capsys):
-    rc = main(
-        [
-            "regress",
-            "--baseline",
-            str(tmp_path / "nope.json"),
-            "--controllers",
-            "pmp",
-            "--processes",
-            "1",
-        ]
-    )
+    rc = gate("--baseline", str(tmp_path / "nope.json"), "--controllers", "pmp")
     assert rc == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "regress --update" in err[0]
 
 
 def test_unknown_controller_is_one_line_exit_2(baseline, capsys):
-    assert (
-        main(["regress", "--baseline", str(baseline), "--controllers", "nope", "--processes", "1"])
-        == 2
-    )
+    assert gate("--baseline", str(baseline), "--controllers", "nope") == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
 
 
@@ -252,26 +237,9 @@ def test_default_selection_has_the_compiled_tier():
 def test_compiled_slowdown_fails_the_gate(tmp_path, monkeypatch, capsys):
     # the compiled pmp step takes ~0.1 ms here; +2 ms of busy-wait is ~20× it
     path = tmp_path / "baseline.json"
-    assert (
-        main(
-            [
-                "regress",
-                "--update",
-                "--baseline",
-                str(path),
-                "--controllers",
-                "pmp[c]",
-                "--processes",
-                "1",
-            ]
-        )
-        == 0
-    )
+    assert gate("--update", "--baseline", str(path), "--controllers", "pmp[c]") == 0
     monkeypatch.setenv(SLOWDOWN_ENV, "pmp[c]=0.002")
-    assert (
-        main(["regress", "--baseline", str(path), "--controllers", "pmp[c]", "--processes", "1"])
-        == 1
-    )
+    assert gate("--baseline", str(path), "--controllers", "pmp[c]") == 1
     out = capsys.readouterr().out
     assert "FAIL" in out and "norm_time_median" in out
 
@@ -282,25 +250,9 @@ def test_cross_normalised_check_catches_one_slowed_entry(tmp_path, monkeypatch, 
     fails the cross-normalised check while the others pass it."""
     path = tmp_path / "baseline.json"
     trio = "pmp,sqp-rti,pf"
-    assert (
-        main(
-            [
-                "regress",
-                "--update",
-                "--baseline",
-                str(path),
-                "--controllers",
-                trio,
-                "--processes",
-                "1",
-            ]
-        )
-        == 0
-    )
+    assert gate("--update", "--baseline", str(path), "--controllers", trio) == 0
     monkeypatch.setenv(SLOWDOWN_ENV, "pmp=x2")
-    assert (
-        main(["regress", "--baseline", str(path), "--controllers", trio, "--processes", "1"]) == 1
-    )
+    assert gate("--baseline", str(path), "--controllers", trio) == 1
     out = capsys.readouterr().out
     lines = {ln.split()[0]: ln for ln in out.splitlines() if ln[:1].isalpha()}
     assert "relative to the other entries" in lines["pmp"]

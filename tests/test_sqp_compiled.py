@@ -1,5 +1,5 @@
 """``sqp`` / ``sqp-rti`` with ``backend=c`` (codegen.sqp_hand) against the numpy controllers,
-and the hand-written kernel against the CasADi-generated one (codegen.sqp_step).
+and the hand-written kernel's pieces against CasADi's derivatives of the symbolic cost.
 
 The compiled step solves the Newton system by Cholesky, exactly; the numpy reference here uses
 ``qp_backend=quadprog`` (a dense exact solve) so that QP accuracy does not enter, and the default
@@ -108,48 +108,54 @@ def test_max_iter_is_reported(robot):
     assert _rel(rc.U, rn.U) <= RTI_RTOL
 
 
-def _casadi_kernel(c):
-    """The CasADi-generated step (codegen.sqp_step) with the constants of controller ``c``."""
-    from mpc_bench.codegen.sqp_step import SQPStepKernel
-    from mpc_bench.controllers import sqp
-
-    return SQPStepKernel(
-        c.cfg,
-        c.eval_problem.C,
-        c._Hq,
-        c._Gp,
-        max_iter=c.max_iter,
-        rti=c.rti,
-        tol=sqp.TOL,
-        armijo_c=sqp.ARMIJO_C,
-        max_halvings=sqp.MAX_HALVINGS,
-        rounding=sqp.ROUNDING,
-    )
+def scale_of(a) -> float:
+    return max(1.0, float(np.abs(a).max()))
 
 
-@pytest.mark.parametrize("name", ["sqp-rti", "sqp"])
-def test_hand_kernel_equals_the_casadi_generated_kernel(robot, name):
-    """The hand-written step (condensed recursions, closed-form potential Hessians, skipped
-    stages) against the step generated from the IPOPT reference's symbolic cost (AD gradient
-    and Hessians), on the same state, ẋ_d and warm start: the same status, iterations and
-    halvings for RTI, with plans to RTI_RTOL; converged ones to the rounding floor (where the
-    stopping test ends, an iteration more or less, is rounding's choice)."""
-    c = build_controller(name, resolve({"backend": "c"}), robot)
-    gen = _casadi_kernel(c)
+def _casadi_pieces(cfg, C):
+    """CasADi's J, ∇J (reverse-mode AD) and per-stage potential Hessians of the symbolic cost
+    IPOPT minimises (casadi_model), as Functions of (x0, ẋ_d, U)."""
+    import casadi as ca
+
+    from mpc_bench.casadi_model import cost_expr, potential_expr, step_expr
+
+    x0, xd, U = ca.SX.sym("x0", 4), ca.SX.sym("xd", 2), ca.SX.sym("U", cfg.N, 2)
+    J = cost_expr(cfg, C, x0, xd, U, "smoothed")
+    x, cols = x0, []
+    for k in range(cfg.N):
+        x = step_expr(cfg, x, U[k, :].T)
+        phi, theta = ca.SX.sym("phi"), ca.SX.sym("theta")
+        H = ca.hessian(potential_expr(cfg, C, phi, theta, "smoothed"), ca.vertcat(phi, theta))[0]
+        stage = ca.Function("h", [phi, theta], [ca.vertcat(H[0, 0], H[0, 1], H[1, 1])])
+        cols.append(stage(x[0], x[1]))
+    return ca.Function("pieces", [x0, xd, U], [J, ca.gradient(J, U), ca.horzcat(*cols).T])
+
+
+def test_hand_pieces_equal_casadi_derivatives_of_the_symbolic_cost(robot):
+    """The hand kernel's J, condensed ∇J and closed-form stage Hessians (entry point
+    sqp_hand_pieces) against CasADi's AD of the cost IPOPT minimises, at the test states and
+    random plans (some stages inside the potentials, some skipped), and its PSD clip against
+    psd_clip_2x2."""
+    from mpc_bench.controllers.sqp import psd_clip_2x2
+    from mpc_bench.problem import desired_velocity
+
+    c = build_controller("sqp", resolve({"backend": "c"}), robot)
+    ref = _casadi_pieces(c.cfg, c.eval_problem.C)
+    rng = np.random.default_rng(7)
+    inside = 0
     for x0, target in zip(STATES, TARGETS, strict=True):
-        U_prev = np.zeros((c.cfg.N, 2))
-        for _ in range(3):
-            U, J, status, it, halvings, grad_inf, xdot_d = c._kernel(x0, target, U_prev)
-            U_g, J_g, status_g, it_g, halvings_g, grad_inf_g = gen(x0, xdot_d, U_prev)
-            assert status == status_g == "ok"
-            assert J == pytest.approx(J_g, rel=COST_RTOL)
-            if name == "sqp-rti":
-                assert (it, halvings) == (it_g, halvings_g)
-                assert _rel(U, U_g) <= RTI_RTOL
-                assert grad_inf == pytest.approx(grad_inf_g, rel=1e-10)
-            else:
-                assert np.abs(U - U_g).max() <= floor(J_g, c.cfg.r)
-            U_prev = U_g
+        xd = desired_velocity(x0, target, c.cfg)
+        for scale in (0.0, 1.0, 4.0):
+            U = rng.normal(0.0, scale, (c.cfg.N, 2))
+            J, g, h, h_psd = c._kernel.pieces(x0, xd, U)
+            J_r, g_r, h_r = (np.array(v) for v in ref(x0, xd, U))
+            assert J == pytest.approx(float(J_r.item()), rel=1e-12)
+            np.testing.assert_allclose(g, g_r, rtol=0, atol=1e-11 * scale_of(g_r))
+            np.testing.assert_allclose(h, h_r, rtol=0, atol=1e-10 * scale_of(h_r))
+            clipped = np.stack(psd_clip_2x2(h[:, 0], h[:, 1], h[:, 2]), 1)
+            np.testing.assert_allclose(h_psd, clipped, rtol=1e-12, atol=1e-13 * scale_of(h))
+            inside += int(np.count_nonzero(np.abs(h_r).sum(1)))
+    assert inside > 0  # some stages were inside a potential's support
 
 
 # ---------------------------------------------------------------------------- replay, slow

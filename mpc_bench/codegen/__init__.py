@@ -11,7 +11,6 @@
 - :mod:`.pmp_step`: the same descent as one CasADi-generated kernel (the cross-check);
 - :mod:`.sqp_hand`: the whole ``sqp`` / ``sqp-rti`` step as one hand-written C kernel (ẋ_d,
   shift, closed-form PSD potential Hessians, mapped Hessian, Cholesky, Armijo line search);
-- :mod:`.sqp_step`: the same step on CasADi-generated cost pieces (the cross-check);
 - :mod:`.timing`: how long a kernel call takes from Python and inside C.
 
 A controller builds its library once (in ``_build``), takes a :class:`Kernel` from it and, every

@@ -24,8 +24,8 @@ so that the compiler vectorises them without reordering any sum: the mapped Hess
 rank-1 update per stage (G_p is lower triangular, so stage k touches the leading (k+1)² block;
 G_pᵀ is the input so that row k of G_p is contiguous), the Cholesky factorisation left-looking
 by columns (each entry's sum in the order of the textbook row form).  The numbers are numpy's to
-rounding (tests/test_sqp_compiled.py; the CasADi-generated step of :mod:`.sqp_step`, the same
-iterations on AD derivatives, is kept as a cross-check of this one).
+rounding (tests/test_sqp_compiled.py), and its pieces (J, ∇J, the stage Hessians; entry point
+``sqp_hand_pieces``) equal CasADi's AD derivatives of the symbolic cost IPOPT minimises.
 
 Status codes: 0 ok, 1 max_iter, 2 failed (H not positive definite or a non-finite step; the
 numpy controller's failed QP, after which the plan is the warm start).
@@ -48,6 +48,7 @@ from .hand_core import (
 )
 
 STEP_NAME = "sqp_hand_step"
+PIECES_NAME = "sqp_hand_pieces"
 STATUS = {0: "ok", 1: "max_iter", 2: "failed"}
 #: entries of the ``options`` input, in order
 OPTIONS = ("max_iter", "rti", "tol", "armijo_c", "max_halvings", "rounding")
@@ -93,10 +94,11 @@ static void sh_psd_clip(double* h) {
 }
 
 /* (h00, h01, h11) per stage at h[3k..3k+2]: the smoothed potentials' exact Hessian at the
-   predicted positions P (Problem.potential_hessian), PSD-clipped; zero at the skipped stages.
+   predicted positions P (Problem.potential_hessian), PSD-clipped when `clip`; zero at the
+   skipped stages.
    With x = Δφ/a, y = Δθ/b: ∇s = (2x/a, 2y/b), so H00 = (4/a²) Σ F''x² + (2/a²) Σ F',
    H01 = (4/ab) Σ F''xy, H11 = (4/b²) Σ F''y² + (2/b²) Σ F'. */
-static void sh_potential_hessians(const ph_problem* pr, const double* P, double* h) {
+static void sh_potential_hessians(const ph_problem* pr, const double* P, double* h, int clip) {
   double dx[PH_N * PH_NP], dy[PH_N * PH_NP], r2[PH_N * PH_NP];
   double t00[PH_NP], t01[PH_NP], t11[PH_NP], t1[PH_NP];
   const double inv_r0 = pr->inv_r0, mu = pr->mu, dl = pr->delta, eps2 = pr->eps2;
@@ -128,7 +130,7 @@ static void sh_potential_hessians(const ph_problem* pr, const double* P, double*
     h[3 * k] = 4.0 * (ia * ia) * ph_sum(t00) + 2.0 * (ia * ia) * s1;
     h[3 * k + 1] = 4.0 * (ia * ib) * ph_sum(t01);
     h[3 * k + 2] = 4.0 * (ib * ib) * ph_sum(t11) + 2.0 * (ib * ib) * s1;
-    sh_psd_clip(h + 3 * k);
+    if (clip) sh_psd_clip(h + 3 * k);
   }
 }
 
@@ -233,7 +235,7 @@ int sqp_hand_step(const double** arg, double** res, long long int* iw, double* w
       break;
     }
     ph_forward(&pr, x0, U, P, V);
-    sh_potential_hessians(&pr, P, h);
+    sh_potential_hessians(&pr, P, h, 1);
     sh_hessian(Hq, Gr, h, H, S);
     if (!sh_cholesky(H)) { status = 2; break; }
     /* the Newton system is axis-major (H_quad's order), the plan row-major */
@@ -288,6 +290,29 @@ int sqp_hand_step_work(long long int* sz_arg, long long int* sz_res, long long i
   *sz_res = 2;
   *sz_iw = 0;
   *sz_w = SH_NU * SH_NU + 3 * PH_N * PH_N;
+  return 0;
+}
+
+/* The pieces of one iteration at (x0, ẋ_d, U), for the tests against CasADi's derivatives of
+   the symbolic cost: res = (J, ∇J row-major, stage Hessians as computed, PSD-clipped ones) */
+int sqp_hand_pieces(const double** arg, double** res, long long int* iw, double* w, int mem) {
+  ph_problem pr;
+  double P[SH_NU], V[SH_NU];
+  (void) iw; (void) w; (void) mem;
+  ph_read_problem(arg[3], &pr);
+  ph_cost_grad(&pr, arg[0], arg[1], arg[2], res[1], res[0]);
+  ph_forward(&pr, arg[0], arg[2], P, V);
+  sh_potential_hessians(&pr, P, res[2], 0);
+  sh_potential_hessians(&pr, P, res[3], 1);
+  return 0;
+}
+
+int sqp_hand_pieces_work(long long int* sz_arg, long long int* sz_res, long long int* sz_iw,
+                         long long int* sz_w) {
+  *sz_arg = 4;
+  *sz_res = 4;
+  *sz_iw = 0;
+  *sz_w = 0;
   return 0;
 }
 """
@@ -355,7 +380,13 @@ class SQPHandKernel:
             [(4, 1), (2, 1), (nu, 1), (n_params(C), 1), (nu, nu), (N, N), (len(OPTIONS), 1)],
             [(nu, 1), (len(INFO), 1)],
         )
-        self.library: Library = build_c_library(c_source(N, len(C)), {STEP_NAME: shapes})
+        pieces = (
+            [(4, 1), (2, 1), (nu, 1), (n_params(C), 1)],
+            [(1, 1), (nu, 1), (3 * N, 1), (3 * N, 1)],
+        )
+        self.library: Library = build_c_library(
+            c_source(N, len(C)), {STEP_NAME: shapes, PIECES_NAME: pieces}
+        )
         self.kernel = self.library.kernel(STEP_NAME)
         self.x0, self.target, self.U_prev, p, Hq, Gr, opts = self.kernel.inputs
         self.U, self.info = self.kernel.outputs
@@ -367,6 +398,22 @@ class SQPHandKernel:
         opts[:] = (max_iter, 1.0 if rti else 0.0, tol, armijo_c, max_halvings, rounding)
         #: the output plan as (N, 2) rows u_k (a view of :attr:`U`)
         self.U_rows = self.U.reshape(N, 2)
+        self._pieces = self.library.kernel(PIECES_NAME)
+        self._pieces.inputs[3][:] = p
+
+    def pieces(self, x0, xdot_d, U) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+        """(J, ∇J (N, 2), stage Hessians (N, 3) rows (h00, h01, h11), the same PSD-clipped)
+        at (x0, ẋ_d, U) as the step computes them: the tests check them against CasADi's
+        derivatives of the symbolic cost."""
+        k = self._pieces
+        k.inputs[0][:] = x0
+        k.inputs[1][:] = xdot_d
+        k.inputs[2][:] = np.ravel(U)
+        k.call()
+        J, g, h, h_psd = k.outputs
+        N = self.U_rows.shape[0]
+        rows = (g.reshape(N, 2), h.reshape(N, 3), h_psd.reshape(N, 3))
+        return (float(J[0]), *(r.copy() for r in rows))
 
     def __call__(
         self, x0, target, U_prev

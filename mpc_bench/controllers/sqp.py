@@ -41,8 +41,9 @@ r = r0 and is infinite at r = 0).
 With ``backend=c`` (``hessian=psd`` only) the whole step, ẋ_d included, is one call of
 hand-written C (:mod:`mpc_bench.codegen.sqp_hand`): the same iterations with the Newton step
 from a dense Cholesky solve of H d = −∇J instead of a QP backend (there are no constraints);
-the constants above are handed to it, the step result is made here.  The CasADi-generated
-step of :mod:`mpc_bench.codegen.sqp_step` is its cross-check (tests/test_sqp_compiled.py).
+the constants above are handed to it, the step result is made here.  Its pieces (J, ∇J, the
+stage Hessians) are checked against CasADi's derivatives of the symbolic cost
+(tests/test_sqp_compiled.py).
 
 Under limits (``constraints=limits``, docs/constraints.md).  Each QP is in z = (ΔU (2N), s (MN)):
 
