@@ -412,8 +412,12 @@ class SQPHandKernel:
         k.call()
         J, g, h, h_psd = k.outputs
         N = self.U_rows.shape[0]
-        rows = (g.reshape(N, 2), h.reshape(N, 3), h_psd.reshape(N, 3))
-        return (float(J[0]), *(r.copy() for r in rows))
+        return (
+            float(J[0]),
+            g.reshape(N, 2).copy(),
+            h.reshape(N, 3).copy(),
+            h_psd.reshape(N, 3).copy(),
+        )
 
     def __call__(
         self, x0, target, U_prev
