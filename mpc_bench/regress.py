@@ -41,12 +41,14 @@ compiled tier (:data:`COMPILED`) also ``name[c]`` (``backend=c``) where a C comp
    (:func:`relative_ratios`).  The deterministic figures must agree between the processes.
 
 Thresholds (what CI runs with): :data:`DEFAULT_THRESHOLD` = 1.5 for the calibrated check, whose
-between-process spread (calibrated ratios 0.81-1.13 on unchanged code) rules out anything near
-1.2; :data:`DEFAULT_RELATIVE_THRESHOLD` = 1.25 for the cross-normalised one.  On the quiet
-machine, 20 runs on unchanged code read 0.89-1.15 (cross-normalised) and 11 runs each slowing
-one entry 1.25x read 1.23-1.45 for the slowed entry (README, "Regression gate"), so
-``--relative-threshold 1.2`` separates the two there; the default keeps 9 % of headroom over
-the largest unchanged reading, because a gate that fails on unchanged code blocks every change.
+spread (calibrated ratios 0.86-1.22 on unchanged code) rules out anything near 1.2;
+:data:`DEFAULT_RELATIVE_THRESHOLD` = 1.25 for the cross-normalised one.  On the quiet machine,
+20 runs on unchanged code read 0.80-1.19 (cross-normalised; 0.92-1.07 in the machine state of
+the baseline, the rest when the machine ran faster and not alike for every kind of code) and 11
+runs each slowing one entry 1.25x read 1.06-1.64 for the slowed entry, 10 of 11 at 1.2 or above
+(README, "Regression gate").  So ``--relative-threshold 1.2`` meets a 1.25x target there; the
+default keeps headroom over the largest unchanged reading, because a gate that fails on
+unchanged code blocks every change.
 
 The gate fails (exit 1) when a normalised time exceeds ``baseline × threshold``, a
 cross-normalised ratio exceeds the relative threshold, or a deterministic figure changed:
