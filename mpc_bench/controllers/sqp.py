@@ -84,6 +84,7 @@ step (nan if the backend reports none); the backends share one protocol and resu
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from functools import partial
 from typing import Any
 
@@ -134,6 +135,39 @@ def qp_attempt(solve) -> tuple[np.ndarray | None, bool, float, str, str, int | N
     if ok and x is not None and not np.isfinite(x).all():
         ok, err = False, "QP backend returned non-finite values"
     return x, ok, res.solver_time_s, err, res.status, res.iterations
+
+
+@dataclass
+class QPTally:
+    """The QPs of one control step, counted as they are solved (:meth:`attempt`)."""
+
+    count: int = 0  #: QPs solved (a failed one included)
+    iterations: int | None = None  #: summed as reported; None while the backend reports none
+    time_s: float = 0.0  #: summed backend-reported time [s]
+    timed: bool = False  #: whether any QP reported a time
+    status: str = ""  #: the last QP's status word
+
+    def attempt(self, solve) -> tuple[np.ndarray | None, bool, str]:
+        """:func:`qp_attempt` of ``solve``, counted: (x, ok, the error text)."""
+        self.count += 1
+        x, ok, t, err, self.status, n_iter = qp_attempt(solve)
+        if n_iter is not None:
+            self.iterations = (self.iterations or 0) + n_iter
+        if math.isfinite(t):
+            self.time_s += t
+            self.timed = True
+        return x, ok, err
+
+    @property
+    def reported_time_s(self) -> float:
+        """The summed QP time, nan when no QP reported one."""
+        return self.time_s if self.timed else math.nan
+
+    def stats(self, failures: int) -> dict:
+        """The step's QP statistics in ``StepResult.info`` (:func:`_qp_stats` and the status)."""
+        out = _qp_stats(self.count, failures, self.iterations, self.reported_time_s)
+        out["qp_status"] = self.status
+        return out
 
 
 class SQPController(Controller):
@@ -365,7 +399,7 @@ class SQPController(Controller):
         status = hk.STATUS[int(code)]
         if status == "failed":
             err = "Newton step failed (H not positive definite or a non-finite step)"
-            return self._failed(x0, xdot_d, U, int(it), math.nan, err)  # U: the warm start
+            return self._failed(x0, xdot_d, U, int(it), err)  # U: the warm start
         self._U = U
         info: dict[str, Any] = {"qp_backend": "cholesky (backend=c)", "hessian": self.hessian}
         info.update(halvings=int(halvings), grad_inf=grad_inf)
@@ -383,33 +417,19 @@ class SQPController(Controller):
         U = warm
         J, g = pr.cost_grad_z(Z0, xdot_d, U)
         q = self._q
-        solver_time = 0.0
-        timed = False
-        qp_iterations = None  # stays None with a backend that reports no iteration count
-        qp_status = ""
+        tally = QPTally()
         halvings = 0
         status = "max_iter"
         it = 0
-        n_qp = 0
         for it in range(1, self.max_iter + 1):
             if not self.rti and float(np.abs(g).max()) <= TOL * max(1.0, abs(J)):
                 status, it = "ok", it - 1
                 break
             H = self.qp_hessian(U, Z0)
             q.reshape(2, N).T[:] = g
-            n_qp += 1
-            d, ok, t, err, qp_status, n_iter = qp_attempt(partial(qp.solve, H, q))
-            if n_iter is not None:
-                qp_iterations = (qp_iterations or 0) + n_iter
-            if math.isfinite(t):
-                solver_time += t
-                timed = True
+            d, ok, err = tally.attempt(partial(qp.solve, H, q))
             if not ok or d is None:
-                stats = _qp_stats(it, 1, qp_iterations, solver_time if timed else math.nan)
-                stats["qp_status"] = qp_status
-                return self._failed(
-                    x0, xdot_d, warm, it, solver_time if timed else math.nan, err, stats
-                )
+                return self._failed(x0, xdot_d, warm, it, err, tally)
             D = d.reshape(2, N).T  # vec(U) is axis-major: a view, no copy
             slope = float(q @ d)  # directional derivative ∇Jᵀd (< 0 for a descent step)
             alpha, accepted = 1.0, False
@@ -443,10 +463,7 @@ class SQPController(Controller):
         self._U = U
         # ∞-norm of ∇J at the returned plan (converged sqp) or at the warm start (rti)
         info = {"halvings": halvings, "grad_inf": float(np.abs(g).max())}
-        t_qp = solver_time if timed else math.nan
-        return self._finish(
-            x0, xdot_d, U, status, it, J, info, (n_qp, qp_iterations, t_qp, qp_status)
-        )
+        return self._finish(x0, xdot_d, U, status, it, J, info, tally)
 
     # ---------------------------------------------------------------- step under limits
     def constrained_qp(self, U, Z0, g, c, JU) -> StepQP:
@@ -514,10 +531,8 @@ class SQPController(Controller):
         J, g = pr.cost_grad_z(Z0, xdot_d, U)
         c, JU, pen = self._merit_terms(x0, U)
         phi = J + pen
-        solver_time, timed = 0.0, False
-        qp_iterations = None
-        qp_status = ""
-        halvings = n_qp = it = 0
+        tally = QPTally()
+        halvings = it = 0
         pred = math.nan
         status = "max_iter"
         ws = lim.cfg.slack_weight
@@ -525,8 +540,7 @@ class SQPController(Controller):
             qpd = self.constrained_qp(U, Z0, g, c, JU)
             if self.qp_log is not None:
                 self.qp_log.append(qpd.copy())
-            n_qp += 1
-            z, ok, t, err, qp_status, n_iter = qp_attempt(
+            z, ok, err = tally.attempt(
                 partial(
                     qp.solve,
                     *(qpd.P, qpd.q, qpd.lb, qpd.ub),
@@ -536,17 +550,8 @@ class SQPController(Controller):
                     initvals=qpd.initvals,
                 )
             )
-            if n_iter is not None:
-                qp_iterations = (qp_iterations or 0) + n_iter
-            if math.isfinite(t):
-                solver_time += t
-                timed = True
             if not ok or z is None:
-                stats = _qp_stats(n_qp, 1, qp_iterations, solver_time if timed else math.nan)
-                stats["qp_status"] = qp_status
-                return self._failed(
-                    x0, xdot_d, warm, it, solver_time if timed else math.nan, err, stats
-                )
+                return self._failed(x0, xdot_d, warm, it, err, tally)
             d = z[:n]
             # the box holds for every α in [0, 1] (convexity); clip the QP's tolerance-level
             # excess so that the plan never leaves it
@@ -595,37 +600,28 @@ class SQPController(Controller):
             "merit": phi,  # Φ(U) of the returned plan (docs/constraints.md)
             "pred_decrease": pred,  # Δ of the last QP (module docstring)
         }
-        t_qp = solver_time if timed else math.nan
-        res = self._finish(
-            x0, xdot_d, U, status, it, J, info, (n_qp, qp_iterations, t_qp, qp_status)
-        )
+        res = self._finish(x0, xdot_d, U, status, it, J, info, tally)
         # the plan's optimal slack is a record, not part of the step: after the clocks stop
         res.bookkeeping = partial(_record_slack, lim, x0, U)
         return res
 
-    def _finish(self, x0, xdot_d, U, status, it, J, info, qp) -> StepResult:
+    def _finish(self, x0, xdot_d, U, status, it, J, info, tally: QPTally) -> StepResult:
         """The StepResult of a finished step (plain or constrained): ``info`` plus the backend,
-        the Hessian option and the QP statistics ``qp`` = (QPs, iterations, time, last
-        status)."""
-        n_qp, qp_iterations, t_qp, qp_status = qp
+        the Hessian option and the step's QP statistics."""
         info = {"qp_backend": self.backend_name, "hessian": self.hessian, **info}
-        info.update(_qp_stats(n_qp, 0, qp_iterations, t_qp))
-        info["qp_status"] = qp_status
+        info.update(tally.stats(failures=0))
+        t_qp = tally.reported_time_s
         return self.plan_result(x0, xdot_d, U, status, it, cost=J, solver_time_s=t_qp, info=info)
 
-    def _failed(self, x0, xdot_d, warm, it, solver_time, err, stats=None) -> StepResult:
+    def _failed(self, x0, xdot_d, warm, it, err, tally: QPTally | None = None) -> StepResult:
+        """A failed step: the warm start is the plan (and the next warm start); with ``tally``
+        the QP statistics of the step, whose last QP failed."""
         self._U = warm
         info = {"qp_backend": self.backend_name, "hessian": self.hessian, "error": err}
-        info.update(stats or {})
-        return self.plan_result(
-            x0,
-            xdot_d,
-            warm,
-            "failed",
-            it,
-            solver_time_s=solver_time,
-            info=info,
-        )
+        if tally is not None:
+            info.update(tally.stats(failures=1))
+        t = math.nan if tally is None else tally.reported_time_s
+        return self.plan_result(x0, xdot_d, warm, "failed", it, solver_time_s=t, info=info)
 
 
 class SQPRTIController(SQPController):
