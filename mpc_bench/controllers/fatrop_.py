@@ -75,9 +75,9 @@ class FatropController(Controller):
 
     def _build_nlp(self) -> StageNLP | StageLimitsNLP:
         """The NLP of the settings read, with the ``nlpsol`` options of ``self._extra_options``."""
-        if self.limits is not None:
-            return self._build_limits_nlp()
         options = {**CALL_OPTIONS, **self._extra_options}
+        if self.limits is not None:
+            return self._build_limits_nlp(options)
         return build_fatrop_nlp(
             self.cfg, self.eval_problem.C, self.tol, max_iter=MAX_ITER, options=options
         )
@@ -167,7 +167,7 @@ class FatropController(Controller):
     # ------------------------------------------------------------ the constrained variant
     # Kept apart from the plain path above (docs/constraints.md): the plain NLP and its
     # step are untouched, the constrained one has its own layout (StageLimitsNLP).
-    def _build_limits_nlp(self) -> StageLimitsNLP:
+    def _build_limits_nlp(self, options: dict[str, Any]) -> StageLimitsNLP:
         assert self.limits is not None
         return build_fatrop_limits_nlp(
             self.cfg,
@@ -175,7 +175,7 @@ class FatropController(Controller):
             self.limits,
             self.tol,
             max_iter=MAX_ITER,
-            options={**CALL_OPTIONS, **self._extra_options},
+            options=options,
         )
 
     def _take_limits_nlp(self, nlp: StageLimitsNLP) -> None:
