@@ -19,8 +19,9 @@ O(N) recursions, vectorised potentials): the plan is numpy's to rounding, not bi
 (tests/test_pmp_compiled.py bounds the difference).
 
 Every number of the problem (weights, K, iterations, the singular points) is an input ``p``
-(layout :data:`PARAMS`), written once when the controller is built; only N and 2M are compiled
-in (fixed loop bounds), so one library serves every K, weight and iteration count of a horizon.
+(layout :data:`.hand_core.PARAMS`), written once when the controller is built; only N and 2M
+are compiled in (fixed loop bounds), so one library serves every K, weight and iteration count
+of a horizon.
 
 Work per iteration (one gradient evaluation and the step; counted on the source below, every
 + − × ÷, sqrt and ceil one flop, as :func:`mpc_bench.microbench.sx_flops` counts CasADi's):
@@ -35,10 +36,9 @@ import numpy as np
 
 from ..problem import ProblemConfig
 from .build import Library, build_c_library
-from .hand_core import (  # noqa: F401  (the flop counts are part of this module's account)
+from .hand_core import (
     CORE_C,
     ORIGINAL_TERM_FLOPS,
-    PARAMS,
     SMOOTHED_TERM_FLOPS,
     STAGE_AXIS_FLOPS,
     STAGE_FLOPS,
