@@ -46,6 +46,7 @@ from .hand_core import (
     n_params,
     write_params,
 )
+from .kernel import Kernel
 
 STEP_NAME = "sqp_hand_step"
 PIECES_NAME = "sqp_hand_pieces"
@@ -398,13 +399,16 @@ class SQPHandKernel:
         opts[:] = (max_iter, 1.0 if rti else 0.0, tol, armijo_c, max_halvings, rounding)
         #: the output plan as (N, 2) rows u_k (a view of :attr:`U`)
         self.U_rows = self.U.reshape(N, 2)
-        self._pieces = self.library.kernel(PIECES_NAME)
-        self._pieces.inputs[3][:] = p
+        self._p = p
+        self._pieces: Kernel | None = None  # the tests' entry point, made when first asked for
 
     def pieces(self, x0, xdot_d, U) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
         """(J, ∇J (N, 2), stage Hessians (N, 3) rows (h00, h01, h11), the same PSD-clipped)
         at (x0, ẋ_d, U) as the step computes them: the tests check them against CasADi's
         derivatives of the symbolic cost."""
+        if self._pieces is None:
+            self._pieces = self.library.kernel(PIECES_NAME)
+            self._pieces.inputs[3][:] = self._p
         k = self._pieces
         k.inputs[0][:] = x0
         k.inputs[1][:] = xdot_d
