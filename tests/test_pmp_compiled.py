@@ -251,6 +251,17 @@ def test_divergence_falls_back_like_numpy(robot):
     assert np.isfinite(rc.u).all()
 
 
+def test_solver_time_is_the_time_inside_the_kernel(robot):
+    """The kernel times itself: a positive time inside the wall time of the step around it,
+    and the record made after the clocks stop still holds the step's plan and u_0."""
+    c = build_controller("pmp", resolve({"backend": "c"}), robot)
+    for x0, target in zip(STATES, TARGETS, strict=True):
+        res = c.step(x0, target)
+        assert 0.0 < res.solver_time_s <= res.wall_time_s
+        np.testing.assert_array_equal(res.u, res.U[0])
+        np.testing.assert_array_equal(res.U, c._hand.U_rows)
+
+
 def test_reset_forgets_the_warm_start(robot):
     _, c = _pair(robot)
     r1 = c.step(STATES[1], TARGETS[1])

@@ -50,6 +50,13 @@ def _pair(name, robot, **over):
     return build_controller(name, s, robot), build_controller(name, {**s, "backend": "c"}, robot)
 
 
+def _set_warm_plan(c, U) -> None:
+    """Make ``U`` the plan the compiled controller shifts into its next warm start (its kernel's
+    plan buffer, which a step leaves in place)."""
+    c._kernel.U[:] = np.ravel(U)
+    c._U = np.array(U)
+
+
 def _rel(U_c, U_n) -> float:
     return float(np.abs(U_c - U_n).max()) / max(1.0, float(np.abs(U_n).max()))
 
@@ -75,7 +82,7 @@ def test_rti_steps_equal_numpy(robot, i):
         assert _rel(rc.U, rn.U) <= RTI_RTOL
         assert rc.cost == pytest.approx(rn.cost, rel=COST_RTOL)
         assert rc.info["grad_inf"] == pytest.approx(rn.info["grad_inf"], rel=1e-10)
-        c._U = rn.U.copy()  # the same warm start next step
+        _set_warm_plan(c, rn.U)  # the same warm start next step
 
 
 @pytest.mark.parametrize("i", range(len(STATES)))
@@ -87,7 +94,7 @@ def test_converged_steps_equal_numpy(robot, i):
         assert rc.cost == pytest.approx(rn.cost, rel=COST_RTOL)
         assert np.abs(rc.U - rn.U).max() <= floor(rn.cost, c.cfg.r)
         assert rc.cost == pytest.approx(c.eval_problem.cost(STATES[i], rc.xdot_d, rc.U), rel=1e-12)
-        c._U = rn.U.copy()
+        _set_warm_plan(c, rn.U)
 
 
 def test_a_failed_newton_step_falls_back_to_the_warm_start(robot):
@@ -99,6 +106,15 @@ def test_a_failed_newton_step_falls_back_to_the_warm_start(robot):
     assert res.status == "failed" and "positive definite" in res.info["error"]
     np.testing.assert_array_equal(res.U, warm)
     np.testing.assert_array_equal(c._U, warm)
+
+
+@pytest.mark.parametrize("name", ["sqp-rti", "sqp"])
+def test_solver_time_is_the_time_inside_the_kernel(robot, name):
+    """The kernel times itself: a positive time inside the wall time of the step around it."""
+    c = build_controller(name, resolve({"backend": "c"}), robot)
+    for x0, target in zip(STATES, TARGETS, strict=True):
+        res = c.step(x0, target)
+        assert 0.0 < res.solver_time_s <= res.wall_time_s
 
 
 def test_max_iter_is_reported(robot):

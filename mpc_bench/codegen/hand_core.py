@@ -79,6 +79,7 @@ STAGE_AXIS_FLOPS = 17
 CORE_C = r"""
 /* mpc_bench.codegen.hand_core: the hand-written cost, gradient and desired velocity */
 #include <math.h>
+#include <time.h>
 
 #define PH_NU (2 * PH_N)
 #define PH_PI 3.141592653589793
@@ -94,6 +95,14 @@ typedef struct {
 } ph_problem;
 
 static int ph_finite(double x) { return x - x == 0.0; }
+
+/* The kernels time themselves on the monotonic clock, entry to return, so that a record can
+   hold the time inside the compiled code apart from the call around it (ctypes, Python). */
+static double ph_seconds_since(const struct timespec* t0) {
+  struct timespec t1;
+  clock_gettime(CLOCK_MONOTONIC, &t1);
+  return (double) (t1.tv_sec - t0->tv_sec) + 1e-9 * (double) (t1.tv_nsec - t0->tv_nsec);
+}
 
 /* numpy's pairwise sum of PH_NP numbers (8 partial sums, then a tree; sequential below 8) */
 static double ph_sum(const double* t) {

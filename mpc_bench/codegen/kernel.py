@@ -103,6 +103,15 @@ class Kernel:
         weakref.finalize(self, _release, release, decref, mem)
         return mem
 
+    def args_with_input(self, index: int, buffer: np.ndarray) -> tuple:
+        """:attr:`c_args` with input ``index`` read from ``buffer`` (e.g. one of the outputs, so
+        that a step's output is the next step's input in place) instead of its own buffer.
+        ``buffer`` must outlive the arguments and hold the input's dense layout."""
+        arg, *rest = self.c_args
+        alias = (ctypes.c_void_p * len(arg))(*arg)
+        alias[index] = buffer.ctypes.data
+        return (alias, *rest)
+
     def call(self) -> None:
         """Run the C function on the current contents of :attr:`inputs`."""
         if self.c_function(*self.c_args):

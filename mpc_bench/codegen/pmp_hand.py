@@ -12,7 +12,8 @@
 4. the smoothed cost J(U) of the result and the divergence test of
    :mod:`mpc_bench.controllers.pmp` (a non-finite plan or cost, or a cost above
    ``diverge_factor`` × max(|J(U_warm)|, 1)): on divergence the plan is the warm start;
-5. out = (u_0, ẋ_d, J(U_warm), J(U) smoothed, diverged).
+5. out = (u_0, ẋ_d, J(U_warm), J(U) smoothed, diverged, the seconds spent in the call, timed
+   by the kernel itself on the monotonic clock).
 
 One gradient evaluation is ``ph_cost_grad`` of :mod:`.hand_core` (the condensed form as
 O(N) recursions, vectorised potentials): the plan is numpy's to rounding, not bit for bit
@@ -29,8 +30,6 @@ Work per iteration (one gradient evaluation and the step; counted on the source 
 """
 
 from __future__ import annotations
-
-import ctypes
 
 import numpy as np
 
@@ -50,7 +49,16 @@ from .hand_core import (
 STEP_NAME = "pmp_hand_step"
 
 #: entries of ``out``
-OUT = ("u_phi", "u_theta", "xdot_d_phi", "xdot_d_theta", "J_warm", "J_final", "diverged")
+OUT = (
+    "u_phi",
+    "u_theta",
+    "xdot_d_phi",
+    "xdot_d_theta",
+    "J_warm",
+    "J_final",
+    "diverged",
+    "inside_s",
+)
 
 _STEP_C = r"""
 /* mpc_bench.codegen.pmp_hand: the fixed-step pmp control step, see the module docstring */
@@ -61,6 +69,8 @@ int pmp_hand_step(const double** arg, double** res, long long int* iw, double* w
   double warm[PH_NU], U[PH_NU], g[PH_NU], xd[2], J_warm, J, limit;
   int i, it, diverged;
   const double* plan;
+  struct timespec t0;
+  clock_gettime(CLOCK_MONOTONIC, &t0);
   (void) iw; (void) w; (void) mem;
   ph_read_problem(arg[3], &pr);
   ph_desired_velocity(&pr, x0, target, xd);
@@ -92,6 +102,7 @@ int pmp_hand_step(const double** arg, double** res, long long int* iw, double* w
   out[4] = J_warm;
   out[5] = J;
   out[6] = diverged ? 1.0 : 0.0;
+  out[7] = ph_seconds_since(&t0);
   return 0;
 }
 
@@ -158,10 +169,7 @@ class PMPHandKernel:
         # The controller's arguments: U_prev is the output plan U itself, so that a step leaves
         # the next step's warm start in place (the kernel reads U_prev whole, into its warm
         # start, before it writes U).  __call__ and the timing loops keep separate buffers.
-        arg, res, iw, w, mem = self.c_args
-        alias = (ctypes.c_void_p * len(arg))(*arg)
-        alias[2] = self.U.ctypes.data
-        self.step_args = (alias, res, iw, w, mem)
+        self.step_args = self.kernel.args_with_input(2, self.U)
         #: the output plan as (N, 2) rows u_k (a view of :attr:`U`)
         self.U_rows = self.U.reshape(N, 2)
         write_params(

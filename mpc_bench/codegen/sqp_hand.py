@@ -54,7 +54,16 @@ STATUS = {0: "ok", 1: "max_iter", 2: "failed"}
 #: entries of the ``options`` input, in order
 OPTIONS = ("max_iter", "rti", "tol", "armijo_c", "max_halvings", "rounding")
 #: entries of ``info``
-INFO = ("J", "status", "iterations", "halvings", "grad_inf", "xdot_d_phi", "xdot_d_theta")
+INFO = (
+    "J",
+    "status",
+    "iterations",
+    "halvings",
+    "grad_inf",
+    "xdot_d_phi",
+    "xdot_d_theta",
+    "inside_s",  # the seconds spent in the call, timed by the kernel on the monotonic clock
+)
 
 #: flops of one stage-point term of the potential Hessian, counted on the C below: the offset
 #: 12 (as the gradient's), +ε² 1, sqrt 1, 1/ρ 1, w 1, 1/(w+δ) 2, Jw 7, Jww 11, 1/ρ², 1/ρ³ 2,
@@ -220,6 +229,8 @@ int sqp_hand_step(const double** arg, double** res, long long int* iw, double* w
   ph_problem pr;
   int it = 0, halvings = 0, status = 1, accepted, i, k, j, a;
   const double* plan;
+  struct timespec t0;
+  clock_gettime(CLOCK_MONOTONIC, &t0);
   (void) iw; (void) mem;
   ph_read_problem(arg[3], &pr);
   ph_desired_velocity(&pr, x0, target, xd);
@@ -282,6 +293,7 @@ int sqp_hand_step(const double** arg, double** res, long long int* iw, double* w
   info[4] = sh_absmax(g, SH_NU);
   info[5] = xd[0];
   info[6] = xd[1];
+  info[7] = ph_seconds_since(&t0);
   return 0;
 }
 
@@ -392,6 +404,10 @@ class SQPHandKernel:
         self.x0, self.target, self.U_prev, p, Hq, Gr, opts = self.kernel.inputs
         self.U, self.info = self.kernel.outputs
         self.c_function, self.c_args = self.kernel.c_function, self.kernel.c_args
+        # The controller's arguments: U_prev is the output plan U itself, so that a step leaves
+        # the next step's warm start in place (the kernel reads U_prev whole, into its warm
+        # start, before it writes U).  __call__ keeps separate buffers.
+        self.step_args = self.kernel.args_with_input(2, self.U)
         # sqp works on the smoothed cost whatever the potential setting (controllers/sqp.py)
         write_params(p, cfg, C, {"K": 0.0, "iterations": 1, "diverge_factor": 0.0, "original": 0.0})
         Hq[...] = H_quad
@@ -431,7 +447,7 @@ class SQPHandKernel:
         self.target[0], self.target[1] = target[0], target[1]
         self.U_prev[:] = np.ravel(U_prev)
         self.kernel.call()
-        J, status, it, halvings, grad_inf, xd0, xd1 = self.info.tolist()
+        J, status, it, halvings, grad_inf, xd0, xd1, _ = self.info.tolist()
         return (
             self.U_rows.copy(),
             J,

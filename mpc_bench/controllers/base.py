@@ -63,6 +63,21 @@ class StepResult:
         return self._X
 
 
+@dataclass
+class Pending:
+    """A step whose plan is still in a solver's output buffer (``ipopt``, ``fatrop``): what
+    :meth:`Controller._record` needs to make its StepResult after the clocks stop."""
+
+    xdot_d: np.ndarray
+    #: (N, 2), possibly a view of the solver's buffer: copied into the record
+    plan: np.ndarray
+    status: str
+    iterations: int
+    solver_time_s: float
+    info: dict[str, Any]
+    bookkeeping: Callable[[StepResult], None] | None = None
+
+
 class Controller(ABC):
     """Base class.  Subclasses implement :meth:`_build`, :meth:`_reset` and :meth:`_solve`."""
 
@@ -94,6 +109,8 @@ class Controller(ABC):
         self.limits = (
             Limits(self.limits_cfg, robot, self.eval_problem) if self.limits_cfg.active else None
         )
+        #: set by a step that returns None from :meth:`_step` with its plan in a solver's buffer
+        self._pending: Pending | None = None
         t = time.perf_counter()
         self._build()
         self.build_time_s = time.perf_counter() - t
@@ -122,13 +139,19 @@ class Controller(ABC):
         it).  Bookkeeping for the metrics (the plan's smoothed cost, when the controller did
         not need it; :attr:`StepResult.bookkeeping`) comes after the clocks stop; the
         predicted states only when read (:attr:`StepResult.X`).
+
+        A step that leaves u_0 and the plan (its next warm start) in buffers, a compiled
+        kernel's or an NLP solver's, returns None from :meth:`_step`, and :meth:`_record` reads
+        them into the StepResult after the clocks stop: copying them into Python objects is
+        bookkeeping a controller on the robot would not do.
         """
         x0 = np.asarray(x0, dtype=float)
         c = time.thread_time_ns()
         t = time.perf_counter_ns()
-        res = self._step(x0, target)
+        done = self._step(x0, target)
         wall = time.perf_counter_ns() - t
         cpu = time.thread_time_ns() - c
+        res = self._record(x0) if done is None else done
         res.wall_time_s, res.cpu_time_s = wall * 1e-9, cpu * 1e-9
         if res.bookkeeping is not None:
             res.bookkeeping(res)
@@ -139,11 +162,31 @@ class Controller(ABC):
             res.predict = partial(self.problem.predict, x0, res.U)
         return res
 
-    def _step(self, x0: np.ndarray, target) -> StepResult:
+    def _step(self, x0: np.ndarray, target) -> StepResult | None:
         """The timed work of :meth:`step`: ẋ_d (eq. 18-22), then :meth:`_solve`.  A controller
-        that computes ẋ_d inside its own compiled step (``pmp`` with ``backend=c``) overrides
-        this and fills :attr:`StepResult.xdot_d` itself."""
+        whose whole step is one compiled call (``pmp``, ``sqp`` with ``backend=c``) overrides
+        this: it writes the inputs, calls, and returns None, the result staying in the
+        kernel's buffers for :meth:`_record`."""
         return self._solve(x0, target, desired_velocity(x0, target, self.cfg))
+
+    def _record(self, x0: np.ndarray) -> StepResult:
+        """The StepResult of a step whose :meth:`_step` (or :meth:`_solve`) returned None,
+        made after the clocks stop: here from :attr:`_pending`, the plan copied out of the
+        solver's buffer; a compiled kernel's controller reads its own buffers instead."""
+        p = self._pending
+        if p is None:
+            raise NotImplementedError(f"{self.name}: the step returned no result")
+        self._pending = None
+        return self.plan_result(
+            x0,
+            p.xdot_d,
+            p.plan.copy(),
+            p.status,
+            p.iterations,
+            solver_time_s=p.solver_time_s,
+            info=p.info,
+            bookkeeping=p.bookkeeping,
+        )
 
     def smoothed_cost(self, x0, xdot_d, U) -> float:
         return self.eval_problem.cost(x0, xdot_d, U, "smoothed")
@@ -185,7 +228,7 @@ class Controller(ABC):
     def _reset(self) -> None: ...
 
     @abstractmethod
-    def _solve(self, x0: np.ndarray, target, xdot_d: np.ndarray) -> StepResult: ...
+    def _solve(self, x0: np.ndarray, target, xdot_d: np.ndarray) -> StepResult | None: ...
 
 
 #: The controllers' name for the warm start of the next step, U shifted by one stage

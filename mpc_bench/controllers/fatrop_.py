@@ -48,7 +48,7 @@ from ..casadi_model import (
     build_fatrop_nlp,
     map_fatrop_status,
 )
-from .base import Controller, StepResult, shift_plan
+from .base import Controller, Pending, StepResult, shift_plan
 from .ipopt_ import MAX_ITER, tol_profile, warm_states
 from .jit import JitBuild
 
@@ -91,8 +91,10 @@ class FatropController(Controller):
         self._solver = self.nlp.solver
         # the solver called on buffers allocated once (no DM conversions per step)
         self._call = SolverCall(self._solver)
-        #: the call's initial guess w as rows (u_k, x_{k+1}) (StageNLP's layout)
+        #: the call's initial guess w and its solution as rows (u_k, x_{k+1}) (StageNLP's
+        #: layout)
         self._w0_rows = self._call.x0.reshape(self.cfg.N, 6)
+        self._w_rows = self._call.x.reshape(self.cfg.N, 6)
 
     def _reset(self) -> None:
         self._U = np.zeros((self.cfg.N, 2))
@@ -101,10 +103,13 @@ class FatropController(Controller):
         #: slack S (N, M) of the previous plan (constrained variant)
         self._S: np.ndarray | None = None
 
-    def _solve(self, x0, target, xdot_d) -> StepResult:
+    def _solve(self, x0, target, xdot_d) -> StepResult | None:
+        """The timed step: warm start, solve, outcome; the plan stays in the solution buffer
+        (as views, the next step's warm start, read before the next call) and
+        :meth:`Controller._record` makes the StepResult after the clocks stop."""
         if self.limits is not None:
             return self._solve_limits(x0, xdot_d)
-        nlp, call = self.nlp, self._call
+        call = self._call
         U_warm = shift_plan(self._U)
         X_warm = warm_states(self.eval_problem, self._X, x0, U_warm)
         # the stage-ordered warm start (StageNLP.pack) written into the call's input buffer
@@ -114,25 +119,18 @@ class FatropController(Controller):
         call.p[4:] = xdot_d
         raw, iters, t_solver, t_fatrop, solved, book = self._run(call)
         status = map_fatrop_status(raw)
-        U = X = None
-        if solved and status != "failed":
-            w = call.x
-            if np.isfinite(w).all():
-                U, X = nlp.unpack(w)  # copies: the buffer is overwritten by the next step
-            else:
-                status = "failed"
+        if solved and status != "failed" and not np.isfinite(call.x).all():
+            status = "failed"
         info = {"solver_status": str(raw), "tol": self.tol_profile, "fatrop_time_s": t_fatrop}
-        if U is None:
-            # Defined fallback (docs/faults.md): the shifted previous plan.
-            U = U_warm
-            self._X = None
-            info["fallback"] = "shifted previous plan"
+        if solved and status != "failed":
+            # StageNLP's layout, as views: the next warm start is read before the next call
+            self._U, self._X = self._w_rows[:, :2], self._w_rows[:, 2:]
         else:
-            self._X = X
-        self._U = U
-        return self.plan_result(
-            x0, xdot_d, U, status, iters, solver_time_s=t_solver, info=info, bookkeeping=book
-        )
+            # Defined fallback (docs/faults.md): the shifted previous plan.
+            self._U, self._X = U_warm, None
+            info["fallback"] = "shifted previous plan"
+        self._pending = Pending(xdot_d, self._U, status, iters, t_solver, info, book)
+        return None
 
     def _run(self, call: SolverCall) -> tuple[Any, int, float, float, bool, Any]:
         """Solve from the call's inputs: (raw status, iterations, solver wall time [s], fatrop's

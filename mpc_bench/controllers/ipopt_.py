@@ -43,7 +43,7 @@ from ..casadi_model import (
     map_status,
 )
 from ..errors import ConfigError
-from .base import Controller, StepResult, shift_plan
+from .base import Controller, Pending, StepResult, shift_plan
 from .jit import JitBuild
 
 #: Named IPOPT tolerance profiles (setting ``tol``): IPOPT ``tol`` and ``constr_viol_tol``;
@@ -155,7 +155,9 @@ class IpoptController(Controller):
         )
         return self.limits.excess(rates)
 
-    def _solve(self, x0, target, xdot_d) -> StepResult:
+    def _solve(self, x0, target, xdot_d) -> StepResult | None:
+        """The timed step: warm start, solve, outcome; :meth:`Controller._record` makes the
+        StepResult (the plan copied out of the solution buffer) after the clocks stop."""
         nlp, call = self.nlp, self._call
         U_warm = shift_plan(self._U)
         X_warm = self._warm_states(x0, U_warm) if nlp.shooting == "multiple" else None
@@ -188,8 +190,9 @@ class IpoptController(Controller):
         status = map_status(raw)
         U = X = None
         if solved and status != "failed":
-            # copies: the call's buffers are overwritten by the next step
-            w, lam_x, lam_g = call.x.copy(), call.lam_x.copy(), call.lam_g.copy()
+            # views of the call's outputs: the next step reads its warm start from them before
+            # its call overwrites them; the record copies the plan (Controller._record)
+            w, lam_x, lam_g = call.x, call.lam_x, call.lam_g
             U, X = nlp.unpack(w)
             if not (np.isfinite(w).all() and np.isfinite(lam_x).all() and np.isfinite(lam_g).all()):
                 status, U = "failed", None
@@ -217,9 +220,8 @@ class IpoptController(Controller):
             self._X = X
             self._lam_x, self._lam_g = lam_x, lam_g
         self._U = U
-        return self.plan_result(
-            x0, xdot_d, U, status, iters, solver_time_s=t_solver, info=info, bookkeeping=book
-        )
+        self._pending = Pending(xdot_d, U, status, iters, t_solver, info, book)
+        return None
 
     def _read_stats(self, res: StepResult) -> None:
         """The records of a successful solve (StepResult.bookkeeping): iterations, status."""

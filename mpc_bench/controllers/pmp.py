@@ -106,11 +106,11 @@ class PMPController(Controller):
         if self._al is not None:
             self._al.reset()
 
-    def _step(self, x0, target) -> StepResult:
+    def _step(self, x0, target) -> StepResult | None:
         """The compiled fixed step: one C call does ẋ_d, the step and the divergence test
-        (:mod:`mpc_bench.codegen.pmp_hand`); here only the inputs are written, the plan copied
-        out (the kernel's plan buffer stays as the next warm start) and the result
-        made.  Other rules and the numpy backend: :meth:`Controller._step`."""
+        (:mod:`mpc_bench.codegen.pmp_hand`); here only the inputs are written.  The plan buffer
+        stays as the next warm start; :meth:`_record` makes the result after the clocks stop.
+        Other rules and the numpy backend: :meth:`Controller._step`."""
         hk = self._hand
         if hk is None:
             return super()._step(x0, target)
@@ -119,15 +119,32 @@ class PMPController(Controller):
         hk.target[1] = target[1]
         if hk.c_function(*hk.step_args):  # the plan buffer is also the next warm start
             raise SolverError("compiled kernel pmp_hand_step returned an error")
+        return None
+
+    def _record(self, x0) -> StepResult:
+        """The compiled step's result, from the kernel's buffers; its solver time is the time
+        the kernel spent inside the compiled code (timed by itself)."""
+        hk = self._hand
         U = hk.U_rows.copy()
-        u0, u1, xd0, xd1, _, cost, diverged = hk.out.tolist()
+        u0, u1, xd0, xd1, _, cost, diverged, inside_s = hk.out.tolist()
         xdot_d = np.array((xd0, xd1))
         n = self.evaluations
         if diverged:
             # as _solve: the warm start is the plan; its smoothed cost after the clocks stop
             info = {"diverged_cost": cost, **self._work}
-            return self.plan_result(x0, xdot_d, U, "diverged", n, info=info)
-        return StepResult(np.array((u0, u1)), "ok", n, cost, xdot_d, U, info=dict(self._work))
+            res = self.plan_result(x0, xdot_d, U, "diverged", n, info=info)
+            res.solver_time_s = inside_s
+            return res
+        return StepResult(
+            np.array((u0, u1)),
+            "ok",
+            n,
+            cost,
+            xdot_d,
+            U,
+            solver_time_s=inside_s,
+            info=dict(self._work),
+        )
 
     def _solve(self, x0, target, xdot_d) -> StepResult:
         if self._kernel is not None:

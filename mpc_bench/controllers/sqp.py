@@ -300,6 +300,8 @@ class SQPController(Controller):
 
     def _reset(self) -> None:
         self._U = np.zeros((self.cfg.N, 2))
+        if self._kernel is not None:
+            self._kernel.U[:] = 0.0  # the compiled step's warm start lives in its plan buffer
         if self.qp is not None:
             self.qp.reset()  # a persistent backend forgets its warm start
 
@@ -381,29 +383,40 @@ class SQPController(Controller):
         return J + float(self.eval_problem.potential(Z[:N], "smoothed").sum())
 
     # ---------------------------------------------------------------- step
-    def _step(self, x0, target) -> StepResult:
+    def _step(self, x0, target) -> StepResult | None:
         """``backend=c``: one C call does ẋ_d and the whole step (:mod:`.codegen.sqp_hand`);
-        here the inputs are written and the result made.  Otherwise :meth:`Controller._step`."""
+        here the inputs are written.  The kernel's plan buffer stays as the next warm start
+        (on failure it holds the warm start, as :meth:`_failed` keeps it); :meth:`_record` makes
+        the result after the clocks stop.  Otherwise :meth:`Controller._step`."""
         hk = self._kernel
         if hk is None:
             return super()._step(x0, target)
         hk.x0[:] = x0
         hk.target[0] = target[0]
         hk.target[1] = target[1]
-        hk.U_prev[:] = self._U.reshape(-1)  # rows u_k: the kernel's row-major layout
-        if hk.c_function(*hk.c_args):
+        if hk.c_function(*hk.step_args):
             raise SolverError("compiled kernel sqp_hand_step returned an error")
-        J, code, it, halvings, grad_inf, xd0, xd1 = hk.info.tolist()
+        return None
+
+    def _record(self, x0) -> StepResult:
+        """The compiled step's result, from the kernel's buffers; its solver time is the time
+        the kernel spent inside the compiled code (timed by itself)."""
+        hk = self._kernel
+        assert hk is not None  # only the compiled step returns None from _step
+        J, code, it, halvings, grad_inf, xd0, xd1, inside_s = hk.info.tolist()
         U = hk.U_rows.copy()
         xdot_d = np.array((xd0, xd1))
         status = hk.STATUS[int(code)]
         if status == "failed":
             err = "Newton step failed (H not positive definite or a non-finite step)"
-            return self._failed(x0, xdot_d, U, int(it), err)  # U: the warm start
-        self._U = U
-        info: dict[str, Any] = {"qp_backend": "cholesky (backend=c)", "hessian": self.hessian}
-        info.update(halvings=int(halvings), grad_inf=grad_inf)
-        return self.plan_result(x0, xdot_d, U, status, int(it), cost=J, info=info)
+            res = self._failed(x0, xdot_d, U, int(it), err)  # U: the warm start
+        else:
+            self._U = U
+            info: dict[str, Any] = {"qp_backend": "cholesky (backend=c)", "hessian": self.hessian}
+            info.update(halvings=int(halvings), grad_inf=grad_inf)
+            res = self.plan_result(x0, xdot_d, U, status, int(it), cost=J, info=info)
+        res.solver_time_s = inside_s
+        return res
 
     def _solve(self, x0, target, xdot_d) -> StepResult:
         if self.limits is not None:
