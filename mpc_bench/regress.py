@@ -24,13 +24,15 @@ compiled tier (:data:`COMPILED`) also ``name[c]`` (``backend=c``) where a C comp
    median calibration CPU time, against the baseline's, fails above ``--threshold``
    (:data:`DEFAULT_THRESHOLD`); it catches a slowdown of everything, numpy itself included.
    The **cross-normalised** check (:func:`relative_ratios`): an entry's ``step_cpu_s`` over the
-   geometric mean of the other entries' measured in the same run, against the same ratio in
-   the baseline, fails above ``--relative-threshold`` (:data:`DEFAULT_RELATIVE_THRESHOLD`).
-   Controller work normalises controller work far better than a synthetic unit does, so this
-   check is the sharp one for a slowdown of one controller (README, "Regression gate", has the
-   measured catch and false-alarm rates).  The controllers' speed ratios are a property of the
-   CPU, so the check is made only against a baseline measured on the same CPU model and core
-   count (:func:`same_machine`); on another, the calibrated check alone decides.
+   geometric mean of the other entries' of its tier measured in the same run
+   (:func:`normalising_groups`: the compiled entries normalise each other, the rest the rest),
+   against the same ratio in the baseline, fails above ``--relative-threshold``
+   (:data:`DEFAULT_RELATIVE_THRESHOLD`).  Controller work normalises controller work far
+   better than a synthetic unit does, so this check is the sharp one for a slowdown of one
+   controller (README, "Regression gate", has the measured catch and false-alarm rates).  The
+   controllers' speed ratios are a property of the CPU, so the check is made only against a
+   baseline measured on the same CPU model and core count (:func:`same_machine`); on another,
+   the calibrated check alone decides.
 
 5. the whole measurement runs in ``--processes`` (:data:`PROCESSES`) fresh processes one after
    the other (:func:`measure_processes`): what one process measures depends on where its code
@@ -40,15 +42,18 @@ compiled tier (:data:`COMPILED`) also ``name[c]`` (``backend=c``) where a C comp
    were measured interleaved) and takes the median of those, in the baseline as in the run
    (:func:`relative_ratios`).  The deterministic figures must agree between the processes.
 
+6. **machine states**: this machine switches, for minutes at a time, between states in which
+   the calibration units run about 1.7x apart and the controllers do not slow alike.  A
+   baseline therefore holds one or more measured states (:attr:`Baseline.states`; ``--update``
+   writes one, :func:`add_state` adds another measured into a file), and a run is compared
+   with the state whose calibration speed is nearest to its own (:func:`nearest_state`).
+
 Thresholds (what CI runs with): :data:`DEFAULT_THRESHOLD` = 1.5 for the calibrated check, whose
 spread (calibrated ratios 0.86-1.22 on unchanged code) rules out anything near 1.2;
-:data:`DEFAULT_RELATIVE_THRESHOLD` = 1.25 for the cross-normalised one.  On the quiet machine,
-20 runs on unchanged code read 0.80-1.19 (cross-normalised; 0.92-1.07 in the machine state of
-the baseline, the rest when the machine ran faster and not alike for every kind of code) and 11
-runs each slowing one entry 1.25x read 1.06-1.64 for the slowed entry, 10 of 11 at 1.2 or above
-(README, "Regression gate").  So ``--relative-threshold 1.2`` meets a 1.25x target there; the
-default keeps headroom over the largest unchanged reading, because a gate that fails on
-unchanged code blocks every change.
+:data:`DEFAULT_RELATIVE_THRESHOLD` = 1.15 for the cross-normalised one.  On the quiet machine,
+against the committed two-state baseline, 20 runs on unchanged code read at most 1.117 and 11
+runs each slowing one entry 1.25x read 1.177-1.356 for the slowed entry (README, "Regression
+gate"): 0 false alarms and 11 of 11 caught at 1.15.
 
 The gate fails (exit 1) when a normalised time exceeds ``baseline × threshold``, a
 cross-normalised ratio exceeds the relative threshold, or a deterministic figure changed:
@@ -81,11 +86,11 @@ import numpy as np
 from . import io
 from .errors import BaselineError, ConfigError, GateFailed, MpcBenchError
 
-SCHEMA = 3
+SCHEMA = 4
 DEFAULT_BASELINE = "results/baseline.json"
 DEFAULT_THRESHOLD = 1.5
 #: threshold of the cross-normalised check (module docstring, step 4)
-DEFAULT_RELATIVE_THRESHOLD = 1.25
+DEFAULT_RELATIVE_THRESHOLD = 1.15
 #: the cross-normalised check needs at least this many entries in both now and the baseline
 MIN_RELATIVE = 3
 WORKLOAD_SCENARIO = "fig4_four_targets"
@@ -394,11 +399,39 @@ def combine_runs(
     return out, differ
 
 
+def tier(entry: str) -> str:
+    """The tier of a gate entry: ``"c"`` for a compiled one (``name[c]``), else ``"numpy"``
+    (the tier of its calibration unit, too)."""
+    return "c" if entry.endswith(COMPILED_SUFFIX) else "numpy"
+
+
+def normalising_groups(common: list[str]) -> list[tuple[list[str], list[str]]]:
+    """(entries, the entries that normalise them) of the cross-normalised check.
+
+    Each tier with at least :data:`MIN_RELATIVE` entries normalises its own: the compiled
+    kernels and the interpreted controllers do not speed up alike when the machine changes
+    state (README, "Regression gate"), so a normaliser of the same kind of code cancels more
+    of such a change.  The entries of a smaller tier are normalised by every entry."""
+    tiers: dict[str, list[str]] = {}
+    for n in common:
+        tiers.setdefault(tier(n), []).append(n)
+    groups, rest = [], []
+    for members in tiers.values():
+        if len(members) >= MIN_RELATIVE:
+            groups.append((members, members))
+        else:
+            rest += members
+    if rest:
+        groups.append((rest, common))
+    return groups
+
+
 def relative_ratios(
     now: dict[str, BaselineEntry], base: dict[str, BaselineEntry]
 ) -> dict[str, float]:
-    """Per entry: its step CPU time relative to the geometric mean of the *other* entries,
-    now against the baseline (the cross-normalised check; module docstring, step 4).
+    """Per entry: its step CPU time relative to the geometric mean of the *other* entries of
+    its tier (:func:`normalising_groups`), now against the baseline (the cross-normalised
+    check; module docstring, step 4).
 
     Only entries in both are used, and only when there are at least :data:`MIN_RELATIVE` of
     them.  Leaving an entry out of its own normaliser makes a slowdown of one controller by F
@@ -408,23 +441,31 @@ def relative_ratios(
     common = [n for n in now if n in base]
     if len(common) < MIN_RELATIVE:
         return {}
-    r_now, r_base = _relative_logs(now, common), _relative_logs(base, common)
-    return {n: math.exp(r_now[n] - r_base[n]) for n in common}
+    out = {}
+    for members, normalisers in normalising_groups(common):
+        r_now = _relative_logs(now, members, normalisers)
+        r_base = _relative_logs(base, members, normalisers)
+        out.update({n: math.exp(r_now[n] - r_base[n]) for n in members})
+    return {n: out[n] for n in common}
 
 
-def _relative_logs(entries: dict[str, BaselineEntry], common: list[str]) -> dict[str, float]:
-    """Per entry of ``common``: the median over measuring processes of log(its step CPU time)
-    minus the mean log of the other entries' in the same process.  Process p of every entry is
-    its p-th run (a baseline written for all entries at once, as ``--update`` does); runs
-    beyond the shortest entry's are left out."""
-    k = len(common) - 1
-    runs = min(len(entries[n].step_cpu_runs_s) for n in common)
-    by_entry: dict[str, list[float]] = {n: [] for n in common}
+def _relative_logs(
+    entries: dict[str, BaselineEntry], members: list[str], normalisers: list[str]
+) -> dict[str, float]:
+    """Per entry of ``members``: the median over measuring processes of log(its step CPU
+    time) minus the mean log of the other ``normalisers``' in the same process.  Process p of
+    every entry is its p-th run (a baseline written for all entries at once, as ``--update``
+    does); runs beyond the shortest entry's are left out."""
+    used = list(dict.fromkeys([*members, *normalisers]))
+    runs = min(len(entries[n].step_cpu_runs_s) for n in used)
+    by_entry: dict[str, list[float]] = {n: [] for n in members}
     for p in range(runs):
-        logs = {n: math.log(entries[n].step_cpu_runs_s[p]) for n in common}
-        total = sum(logs.values())
-        for n in common:
-            by_entry[n].append(logs[n] - (total - logs[n]) / k)
+        logs = {n: math.log(entries[n].step_cpu_runs_s[p]) for n in used}
+        total = sum(logs[n] for n in normalisers)
+        for n in members:
+            others = [m for m in normalisers if m != n]
+            own = logs[n] if n in normalisers else 0.0
+            by_entry[n].append(logs[n] - (total - own) / len(others))
     return {n: statistics.median(v) for n, v in by_entry.items()}
 
 
@@ -455,6 +496,12 @@ def compare_entry(
             f"step time relative to the other entries {relative:.2f}× baseline "
             f"(> {relative_threshold:g}×)"
         )
+    return problems + figure_problems(now, base)
+
+
+def figure_problems(now: BaselineEntry, base: BaselineEntry) -> list[str]:
+    """How the deterministic figures of ``now`` differ from ``base``'s (empty: they agree)."""
+    problems = []
     if now.iterations != base.iterations:
         problems.append(f"iterations {now.iterations} != {base.iterations}")
     if not _close(now.closed_loop_cost, base.closed_loop_cost):
@@ -515,7 +562,34 @@ class Baseline:
     schema: int
     workload: dict[str, Any]
     environment: dict[str, Any]
-    controllers: dict[str, BaselineEntry]
+    controllers: dict[str, BaselineEntry]  #: the state ``--update`` measured
+    #: the same entries measured in further machine states (``--add-state``)
+    other_states: tuple[dict[str, BaselineEntry], ...] = ()
+
+    @property
+    def states(self) -> list[dict[str, BaselineEntry]]:
+        """Every measured state, ``controllers`` first."""
+        return [self.controllers, *self.other_states]
+
+
+def state_offset(now: dict[str, BaselineEntry], state: dict[str, BaselineEntry]) -> float:
+    """How much slower the machine ran ``now`` than in ``state``: the mean over their common
+    entries of log(calibration time now / then) (0: the same speed; NaN: nothing in common).
+
+    The calibration units are fixed code, so this tells the machine's state, not the code's."""
+    common = [n for n in now if n in state]
+    if not common:
+        return math.nan
+    logs = [math.log(now[n].calibration_median_s / state[n].calibration_median_s) for n in common]
+    return statistics.fmean(logs)
+
+
+def nearest_state(now: dict[str, BaselineEntry], base: Baseline) -> int:
+    """Index into :attr:`Baseline.states` of the state whose calibration speed is nearest to
+    the run's (:func:`state_offset`); the run is compared with that state only."""
+    offsets = [abs(state_offset(now, st)) for st in base.states]
+    finite = [(o, i) for i, o in enumerate(offsets) if math.isfinite(o)]
+    return min(finite)[1] if finite else 0
 
 
 def workload() -> dict[str, Any]:
@@ -548,8 +622,6 @@ def load_baseline(path: Path) -> Baseline:
     :data:`SCHEMA` or another ``workload`` than :func:`workload` is refused, never compared."""
     import json
 
-    from .records import RecordError, read_value
-
     path = Path(path)
     where = f"baseline {path}"
     if not path.exists():
@@ -579,35 +651,59 @@ def load_baseline(path: Path) -> Baseline:
         raise BaselineError(
             f"{where} was measured on another workload (differs in {', '.join(diff)}); {REBUILD}"
         )
-    ctrls = data.get("controllers")
+    entries = _read_entries(data.get("controllers"), path, "controllers")
+    others = data.get("other_states", [])
+    if not isinstance(others, list):
+        raise BaselineError(
+            f"{where}: 'other_states' must be a list, not {_kind(others)}; {REBUILD}"
+        )
+    states = []
+    for i, st in enumerate(others):
+        ctrls = st.get("controllers") if isinstance(st, dict) else None
+        read = _read_entries(ctrls, path, f"other_states[{i}].controllers")
+        if set(read) != set(entries):
+            raise BaselineError(
+                f"{where}: other_states[{i}] holds other entries than 'controllers'; {REBUILD}"
+            )
+        states.append(read)
+    env = data.get("environment")
+    return Baseline(
+        SCHEMA, dict(wl), dict(env) if isinstance(env, dict) else {}, entries, tuple(states)
+    )
+
+
+def _read_entries(ctrls: Any, path: Path, key: str) -> dict[str, BaselineEntry]:
+    """The checked entries of one measured state (``key``: where they are in the file)."""
+    from .records import RecordError, read_value
+
+    where = f"baseline {path}"
     if not isinstance(ctrls, dict) or not ctrls:
-        raise BaselineError(f"{where} has no 'controllers' object with entries; {REBUILD}")
+        raise BaselineError(f"{where} has no '{key}' object with entries; {REBUILD}")
     entries = {}
     for n, e in ctrls.items():
         try:
-            entry = read_value(BaselineEntry, e, str(path), f"controllers.{n}")
+            entry = read_value(BaselineEntry, e, str(path), f"{key}.{n}")
         except RecordError as exc:
             raise BaselineError(f"baseline {exc}; {REBUILD}") from None
         for k in _POSITIVE:
             v = getattr(entry, k)
             if not (math.isfinite(v) and v > 0):
                 raise BaselineError(
-                    f"{where}: controllers.{n}.{k} = {v} must be a finite number > 0; {REBUILD}"
+                    f"{where}: {key}.{n}.{k} = {v} must be a finite number > 0; {REBUILD}"
                 )
         runs = entry.step_cpu_runs_s
         if not runs or not all(math.isfinite(v) and v > 0 for v in runs):
             raise BaselineError(
-                f"{where}: controllers.{n}.step_cpu_runs_s = {list(runs)} must hold finite "
+                f"{where}: {key}.{n}.step_cpu_runs_s = {list(runs)} must hold finite "
                 f"numbers > 0; {REBUILD}"
             )
         if entry.timed_steps < 1 or entry.iterations < 0:
             raise BaselineError(
-                f"{where}: controllers.{n} has timed_steps {entry.timed_steps} and iterations "
+                f"{where}: {key}.{n} has timed_steps {entry.timed_steps} and iterations "
                 f"{entry.iterations} (need >= 1 and >= 0); {REBUILD}"
             )
         entries[str(n)] = entry
-    env = data.get("environment")
-    return Baseline(SCHEMA, dict(wl), dict(env) if isinstance(env, dict) else {}, entries)
+    return entries
 
 
 def same_machine(base_env: dict[str, Any], env: dict[str, Any]) -> bool:
@@ -638,10 +734,53 @@ class GateResult:
     problems: dict[str, list[str]]  #: per controller: why it fails (empty: ok)
     elapsed_s: float
     relative: dict[str, float]  #: per controller: the cross-normalised ratio (if measured)
+    #: (index of the baseline state compared with, how many there are, calibration ratio
+    #: now / then); None when nothing was compared
+    state: tuple[int, int, float] | None = None
 
     @property
     def failed(self) -> bool:
         return any(self.problems.values())
+
+
+def baseline_data(
+    states: list[dict[str, BaselineEntry]], environment: dict[str, Any]
+) -> dict[str, Any]:
+    """The JSON object of a baseline with these measured states (the first is ``controllers``)."""
+    import dataclasses
+
+    def entries(st: dict[str, BaselineEntry]) -> dict[str, Any]:
+        return {n: dataclasses.asdict(e) for n, e in st.items()}
+
+    return {
+        "schema": SCHEMA,
+        "workload": workload(),
+        "environment": environment,
+        "controllers": entries(states[0]),
+        "other_states": [{"controllers": entries(st)} for st in states[1:]],
+    }
+
+
+def add_state(baseline: Path, measurement: Path) -> Baseline:
+    """Add the state measured in ``measurement`` (a file ``--update --baseline FILE`` wrote, on
+    the same code) to ``baseline``, and return the result.  Refused (GateFailed) unless it
+    holds the same entries with the same deterministic figures: another state of the machine,
+    not other code."""
+    base, extra = load_baseline(baseline), load_baseline(measurement)
+    if set(extra.controllers) != set(base.controllers):
+        raise GateFailed(
+            f"{measurement} holds other entries than the baseline {baseline}: measure all of "
+            "them, with `mpc-bench regress --update --baseline FILE`"
+        )
+    changed = [n for n, e in extra.controllers.items() if figure_problems(e, base.controllers[n])]
+    if changed:
+        raise GateFailed(
+            f"the deterministic figures of {', '.join(changed)} in {measurement} differ from "
+            f"the baseline's (other code): {REBUILD}"
+        )
+    states = [*base.states, *extra.states]
+    io.atomic_write_json(baseline, baseline_data(states, base.environment))
+    return load_baseline(baseline)
 
 
 def run_gate(
@@ -653,21 +792,32 @@ def run_gate(
     slowdown: dict[str, Slowdown] | None = None,
     relative_threshold: float = DEFAULT_RELATIVE_THRESHOLD,
     processes: int = PROCESSES,
+    measurement: Path | None = None,
 ) -> GateResult:
     """Measure the workload of every controller in ``processes`` processes and compare (or
-    with ``update``, rewrite)."""
-    import dataclasses
+    with ``update``, rewrite).  With ``measurement`` (a file ``--update`` wrote) nothing is
+    measured: that run is judged against ``baseline``.
 
+    The run is compared with the baseline's state nearest to it in the machine's speed
+    (:func:`nearest_state`)."""
     if not (threshold > 1.0 and math.isfinite(threshold)):
         raise ConfigError(f"--threshold {threshold} must be a finite number > 1")
     if not (relative_threshold > 1.0 and math.isfinite(relative_threshold)):
         raise ConfigError(f"--relative-threshold {relative_threshold} must be a finite number > 1")
+    if update and measurement is not None:
+        raise ConfigError("--update measures; --measurement judges a saved run: choose one")
     base = None if update else load_baseline(baseline)
-    if base is not None:
-        check_covers(base, names, baseline)  # fail closed before minutes of measuring
-    slow = slowdown or {}
     t0 = time.perf_counter()
-    now, differ = measure_processes(names, slow, processes)
+    differ: list[str] = []
+    if measurement is not None:
+        saved = load_baseline(measurement)
+        now = saved.controllers
+        env = saved.environment
+    else:
+        if base is not None:
+            check_covers(base, names, baseline)  # fail closed before minutes of measuring
+        now, differ = measure_processes(names, slowdown or {}, processes)
+        env = io.environment()
     elapsed = time.perf_counter() - t0
     if update and differ:
         raise GateFailed(
@@ -675,24 +825,23 @@ def run_gate(
             "processes: no baseline written"
         )
     if update:
+        # a fresh baseline in this state; entries not measured now are kept from the old one,
+        # other states are dropped (they are the old code's: add them again with --add-state)
         old: dict[str, BaselineEntry] = {}
         if baseline.is_file():
             try:
                 old = load_baseline(baseline).controllers
             except MpcBenchError:
                 old = {}
-        data = {
-            "schema": SCHEMA,
-            "workload": workload(),
-            "environment": io.environment(),
-            "controllers": {n: dataclasses.asdict(e) for n, e in {**old, **now}.items()},
-        }
-        io.atomic_write_json(baseline, data)
+        io.atomic_write_json(baseline, baseline_data([{**old, **now}], io.environment()))
         return GateResult(now, None, {n: [] for n in now}, elapsed, {})
-    entries = base.controllers if base is not None else {}
+    assert base is not None
+    k = nearest_state(now, base)
+    entries = base.states[k]
+    state = (k, len(base.states), math.exp(state_offset(now, entries)))
     # the cross-normalised check compares controllers with each other: their speed ratios are
     # a property of the CPU, so a baseline from another CPU is held to the calibrated check only
-    same_cpu = base is not None and same_machine(base.environment, io.environment())
+    same_cpu = same_machine(base.environment, env)
     rel = relative_ratios(now, entries) if same_cpu else {}
     problems = {}
     for n, e in now.items():
@@ -704,4 +853,4 @@ def run_gate(
         )
         if n in differ:
             problems[n].append("deterministic figures differ between the measuring processes")
-    return GateResult(now, entries, problems, elapsed, rel)
+    return GateResult(now, entries, problems, elapsed, rel, state)

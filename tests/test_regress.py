@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 
 import pytest
 
@@ -20,14 +21,19 @@ from mpc_bench.regress import (
     SLOWDOWN_ENV,
     BaselineEntry,
     Slowdown,
+    baseline_data,
     combine_runs,
     compare_entry,
     gate_entries,
+    load_baseline,
+    nearest_state,
+    normalising_groups,
     parse_slowdown,
     relative_ratios,
     same_machine,
     select,
     split_entry,
+    state_offset,
 )
 
 needs_cc = pytest.mark.skipif(not compiler_status()[0], reason="no usable C compiler")
@@ -164,6 +170,38 @@ def test_relative_ratios_read_a_single_slowdown_exactly():
     assert relative_ratios(_cpu(a=1e-3, b=1e-3), _cpu(a=1e-3, b=1e-3)) == {}
 
 
+def test_each_tier_normalises_its_own_entries():
+    """A machine state that speeds the numpy tier up 1.3x and the compiled one only 1.1x reads
+    1.0 for every unchanged entry, and a compiled entry slowed 1.25x reads 1.25; normalised by
+    every entry instead, the unchanged compiled ones would read above 1."""
+    base = _cpu(a=1e-3, b=2e-4, c=5e-3, **{"x[c]": 2e-5, "y[c]": 4e-5, "z[c]": 3e-5})
+    now = _cpu(
+        a=1e-3 / 1.3,
+        b=2e-4 / 1.3,
+        c=5e-3 / 1.3,
+        **{"x[c]": 1.25 * 2e-5 / 1.1, "y[c]": 4e-5 / 1.1, "z[c]": 3e-5 / 1.1},
+    )
+    rel = relative_ratios(now, base)
+    assert rel["x[c]"] == pytest.approx(1.25)
+    for n in "abc":
+        assert rel[n] == pytest.approx(1.0)
+    for n in ("y[c]", "z[c]"):  # x[c] is in their normaliser: 1.25^(-1/2)
+        assert rel[n] == pytest.approx(1.25 ** (-1 / 2))
+    assert normalising_groups(list(now)) == [
+        (["a", "b", "c"],) * 2,
+        (["x[c]", "y[c]", "z[c]"],) * 2,
+    ]
+
+
+def test_a_tier_too_small_to_normalise_itself_is_normalised_by_every_entry():
+    base = _cpu(a=1e-3, b=2e-4, c=5e-3, **{"x[c]": 2e-5, "y[c]": 4e-5})
+    now = _cpu(a=1e-3, b=2e-4, c=5e-3, **{"x[c]": 1.25 * 2e-5, "y[c]": 4e-5})
+    rel = relative_ratios(now, base)
+    assert rel["x[c]"] == pytest.approx(1.25)  # against a, b, c and y[c]
+    assert rel["a"] == pytest.approx(1.0)  # the numpy tier normalises itself
+    assert normalising_groups(list(now))[1] == (["x[c]", "y[c]"], list(now))
+
+
 def test_relative_ratios_form_the_ratio_within_each_process():
     """Several measuring processes: a process that ran on a slower machine slows all of its
     entries alike and changes no relative time; the median over processes drops one process
@@ -182,6 +220,74 @@ def test_relative_ratios_form_the_ratio_within_each_process():
     assert rel["a"] == pytest.approx(1.25 ** (-1 / 3))
     # the medians of the raw times instead would mix processes: b's median is not 1.25x
     assert now["b"].step_cpu_s / base["b"].step_cpu_s != pytest.approx(1.25)
+
+
+def _state(cal: float, **times) -> dict[str, BaselineEntry]:
+    """Entries measured in a machine state whose calibration unit took ``cal`` seconds."""
+    return {
+        n: dataclasses.replace(e, calibration_median_s=cal, norm_time_median=e.step_cpu_s / cal)
+        for n, e in _cpu(**times).items()
+    }
+
+
+def _write(path, states, env=None):
+    from mpc_bench import io
+
+    path.write_text(json.dumps(baseline_data(states, env or io.environment())))
+    return path
+
+
+TIMES = {"a": 1e-3, "b": 2e-4, "c": 5e-3, "d": 1e-4}
+
+
+def test_the_run_is_compared_with_the_nearest_machine_state(tmp_path):
+    """Two states, the second 1.7x slower by the calibration units and not alike for every
+    entry; a run in the slow state is judged against the slow state."""
+    fast = _state(2.5e-4, **TIMES)
+    slow = _state(4.25e-4, a=1.7e-3, b=2.2 * 2e-4, c=1.5 * 5e-3, d=1.7e-4)
+    base = load_baseline(_write(tmp_path / "b.json", [fast, slow]))
+    assert len(base.states) == 2 and base.states[1]["b"].step_cpu_s == pytest.approx(4.4e-4)
+    assert nearest_state(_state(4.0e-4, **TIMES), base) == 1
+    assert nearest_state(_state(2.7e-4, **TIMES), base) == 0
+    assert state_offset(_state(5e-4, **TIMES), fast) == pytest.approx(math.log(2.0))
+
+
+def test_add_state_and_judge_saved_measurements(tmp_path, capsys):
+    fast = _state(2.5e-4, **TIMES)
+    slow = _state(4.25e-4, a=1.7e-3, b=2.2 * 2e-4, c=1.5 * 5e-3, d=1.7e-4)
+    path = _write(tmp_path / "baseline.json", [fast])
+    slow_file = _write(tmp_path / "slow.json", [slow])
+    assert main(["regress", "--baseline", str(path), "--add-state", str(slow_file)]) == 0
+    assert "2 states" in capsys.readouterr().out
+    assert len(load_baseline(path).states) == 2
+    # a run in the slow state, unchanged: judged against the slow state, it passes
+    run = _write(tmp_path / "run.json", [_state(4.3e-4, a=1.7e-3, b=4.4e-4, c=7.5e-3, d=1.7e-4)])
+    assert main(["regress", "--baseline", str(path), "--measurement", str(run)]) == 0
+    assert "baseline state 2 of 2" in capsys.readouterr().out
+    # the same run judged against the fast state alone: b and c read far off
+    only_fast = _write(tmp_path / "fast.json", [fast])
+    assert main(["regress", "--baseline", str(only_fast), "--measurement", str(run)]) == 1
+    # b slowed 1.3x in the slow state: caught against the slow state
+    slowed = _write(
+        tmp_path / "slowed.json", [_state(4.3e-4, a=1.7e-3, b=1.3 * 4.4e-4, c=7.5e-3, d=1.7e-4)]
+    )
+    assert main(["regress", "--baseline", str(path), "--measurement", str(slowed)]) == 1
+    out = capsys.readouterr().out
+    line = next(ln for ln in out.splitlines() if ln.startswith("b "))
+    assert "relative to the other entries" in line
+
+
+def test_add_state_refuses_other_code_or_entries(tmp_path, capsys):
+    fast = _state(2.5e-4, **TIMES)
+    path = _write(tmp_path / "baseline.json", [fast])
+    other = {n: dataclasses.replace(e, iterations=e.iterations + 1) for n, e in fast.items()}
+    for bad in ({"a": fast["a"], "b": fast["b"]}, other):
+        f = _write(tmp_path / "bad.json", [bad])
+        assert main(["regress", "--baseline", str(path), "--add-state", str(f)]) == 1
+        assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    assert len(load_baseline(path).states) == 1  # the baseline is unchanged
+    rc = main(["regress", "--baseline", str(path), "--add-state", str(path), "--update"])
+    assert rc == 2
 
 
 def test_combine_runs_takes_medians_and_flags_differing_figures():

@@ -39,6 +39,20 @@ def add_arguments(p) -> None:
         "--update", action="store_true", help="measure and rewrite the baseline, do not compare"
     )
     p.add_argument(
+        "--add-state",
+        default=None,
+        metavar="FILE",
+        help="add the machine state measured in FILE (written by `--update --baseline FILE` on "
+        "the same code) to the baseline, do not measure",
+    )
+    p.add_argument(
+        "--measurement",
+        default=None,
+        metavar="FILE",
+        help="judge the run saved in FILE (written by `--update --baseline FILE`) against the "
+        "baseline instead of measuring",
+    )
+    p.add_argument(
         "--controllers",
         default=None,
         help="comma-separated controllers (default: every available one)",
@@ -53,9 +67,18 @@ def add_arguments(p) -> None:
 
 
 def main(args) -> int:
-    from ..regress import SLOWDOWN_ENV, parse_slowdown, run_gate, select
+    from ..errors import ConfigError
+    from ..regress import SLOWDOWN_ENV, add_state, parse_slowdown, run_gate, select
 
     path = Path(args.baseline)
+    if args.add_state is not None:
+        if args.update or args.measurement is not None:
+            raise ConfigError(
+                "--add-state only adds a saved state: leave out --update/--measurement"
+            )
+        base = add_state(path, Path(args.add_state))
+        print(f"added the state of {args.add_state} to {path}: {len(base.states)} states")
+        return 0
     res = run_gate(
         select(args.controllers),
         path,
@@ -64,6 +87,7 @@ def main(args) -> int:
         slowdown=parse_slowdown(os.environ.get(SLOWDOWN_ENV)),
         relative_threshold=args.relative_threshold,
         processes=args.processes,
+        measurement=None if args.measurement is None else Path(args.measurement),
     )
     header = ["controller", "norm time", "baseline", "ratio", "relative", "step p50 [ms]"]
     header += ["iterations"]
@@ -100,6 +124,12 @@ def main(args) -> int:
         print(
             "\nthe cross-normalised check was not made (a baseline from another CPU, or fewer "
             "than 3 entries in both): the calibrated check alone decides"
+        )
+    if res.state is not None:
+        k, n_states, speed = res.state
+        print(
+            f"\ncompared with baseline state {k + 1} of {n_states}, the nearest in the machine's "
+            f"speed (calibration {speed:.2f}× its)"
         )
     verdict = "FAIL" if res.failed else "ok"
     count = len(res.now)
