@@ -463,9 +463,8 @@ def _relative_logs(
         logs = {n: math.log(entries[n].step_cpu_runs_s[p]) for n in used}
         total = sum(logs[n] for n in normalisers)
         for n in members:
-            others = [m for m in normalisers if m != n]
-            own = logs[n] if n in normalisers else 0.0
-            by_entry[n].append(logs[n] - (total - own) / len(others))
+            own = n in normalisers  # leave the entry out of its own normaliser
+            by_entry[n].append(logs[n] - (total - own * logs[n]) / (len(normalisers) - own))
     return {n: statistics.median(v) for n, v in by_entry.items()}
 
 

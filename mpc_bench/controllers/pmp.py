@@ -122,28 +122,25 @@ class PMPController(Controller):
         return None
 
     def _record(self, x0) -> StepResult:
-        """The compiled step's result, from the kernel's buffers; its solver time is the time
-        the kernel spent inside the compiled code (timed by itself)."""
+        """The compiled step's result, from the kernel's buffers (u_0 is the plan's first row);
+        its solver time is the time the kernel spent inside the compiled code (timed by
+        itself).  A diverged step's plan is the warm start, its smoothed cost computed after
+        the clocks stop, as in :meth:`_solve`."""
         hk = self._hand
-        U = hk.U_rows.copy()
-        u0, u1, xd0, xd1, _, cost, diverged, inside_s = hk.out.tolist()
-        xdot_d = np.array((xd0, xd1))
-        n = self.evaluations
+        _, _, xd0, xd1, _, cost, diverged, inside_s = hk.out.tolist()
         if diverged:
-            # as _solve: the warm start is the plan; its smoothed cost after the clocks stop
-            info = {"diverged_cost": cost, **self._work}
-            res = self.plan_result(x0, xdot_d, U, "diverged", n, info=info)
-            res.solver_time_s = inside_s
-            return res
-        return StepResult(
-            np.array((u0, u1)),
-            "ok",
-            n,
-            cost,
-            xdot_d,
-            U,
+            status, info, cost = "diverged", {"diverged_cost": cost, **self._work}, None
+        else:
+            status, info = "ok", dict(self._work)
+        return self.plan_result(
+            x0,
+            np.array((xd0, xd1)),
+            hk.U_rows.copy(),
+            status,
+            self.evaluations,
+            cost=cost,
             solver_time_s=inside_s,
-            info=dict(self._work),
+            info=info,
         )
 
     def _solve(self, x0, target, xdot_d) -> StepResult:

@@ -410,13 +410,14 @@ class SQPController(Controller):
         if status == "failed":
             err = "Newton step failed (H not positive definite or a non-finite step)"
             res = self._failed(x0, xdot_d, U, int(it), err)  # U: the warm start
-        else:
-            self._U = U
-            info: dict[str, Any] = {"qp_backend": "cholesky (backend=c)", "hessian": self.hessian}
-            info.update(halvings=int(halvings), grad_inf=grad_inf)
-            res = self.plan_result(x0, xdot_d, U, status, int(it), cost=J, info=info)
-        res.solver_time_s = inside_s
-        return res
+            res.solver_time_s = inside_s
+            return res
+        self._U = U
+        info: dict[str, Any] = {"qp_backend": "cholesky (backend=c)", "hessian": self.hessian}
+        info.update(halvings=int(halvings), grad_inf=grad_inf)
+        return self.plan_result(
+            x0, xdot_d, U, status, int(it), cost=J, solver_time_s=inside_s, info=info
+        )
 
     def _solve(self, x0, target, xdot_d) -> StepResult:
         if self.limits is not None:
