@@ -609,11 +609,13 @@ def workload() -> dict[str, Any]:
 
 
 REBUILD = "rebuild it with `mpc-bench regress --update`"
+#: the hint for a saved measurement (``--measurement``, ``--add-state``) that cannot be used
+REMEASURE = "write it with `mpc-bench regress --update --baseline FILE`"
 #: fields of an entry that must be finite and > 0 (the gate divides by them)
 _POSITIVE = ("norm_time_median", "step_cpu_s", "step_median_s", "calibration_median_s")
 
 
-def load_baseline(path: Path) -> Baseline:
+def load_baseline(path: Path, role: str = "baseline") -> Baseline:
     """The baseline in ``path``, checked; :class:`BaselineError` with one line if unusable.
 
     The gate fails closed: a missing or unreadable file, invalid JSON, a wrong shape or type, a
@@ -622,23 +624,24 @@ def load_baseline(path: Path) -> Baseline:
     import json
 
     path = Path(path)
-    where = f"baseline {path}"
+    where = f"{role} {path}"
+    fix = REBUILD if role == "baseline" else REMEASURE
     if not path.exists():
-        raise BaselineError(f"{where} not found; {REBUILD}")
+        raise BaselineError(f"{where} not found; {fix}")
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except OSError as exc:
-        raise BaselineError(f"{where} cannot be read ({exc.strerror or exc}); {REBUILD}") from None
+        raise BaselineError(f"{where} cannot be read ({exc.strerror or exc}); {fix}") from None
     except UnicodeDecodeError:
-        raise BaselineError(f"{where} is not UTF-8 text; {REBUILD}") from None
+        raise BaselineError(f"{where} is not UTF-8 text; {fix}") from None
     except ValueError as exc:
-        raise BaselineError(f"{where} is not valid JSON ({exc}); {REBUILD}") from None
+        raise BaselineError(f"{where} is not valid JSON ({exc}); {fix}") from None
     if not isinstance(data, dict):
-        raise BaselineError(f"{where} must hold a JSON object, not {_kind(data)}; {REBUILD}")
+        raise BaselineError(f"{where} must hold a JSON object, not {_kind(data)}; {fix}")
     schema = data.get("schema")
     if isinstance(schema, bool) or schema != SCHEMA:
         raise BaselineError(
-            f"{where} has schema {schema!r}, this version reads schema {SCHEMA}; {REBUILD}"
+            f"{where} has schema {schema!r}, this version reads schema {SCHEMA}; {fix}"
         )
     wl = data.get("workload")
     if wl != workload():
@@ -648,21 +651,19 @@ def load_baseline(path: Path) -> Baseline:
             else ["workload"]
         )
         raise BaselineError(
-            f"{where} was measured on another workload (differs in {', '.join(diff)}); {REBUILD}"
+            f"{where} was measured on another workload (differs in {', '.join(diff)}); {fix}"
         )
-    entries = _read_entries(data.get("controllers"), path, "controllers")
+    entries = _read_entries(data.get("controllers"), where, fix, "controllers")
     others = data.get("other_states", [])
     if not isinstance(others, list):
-        raise BaselineError(
-            f"{where}: 'other_states' must be a list, not {_kind(others)}; {REBUILD}"
-        )
+        raise BaselineError(f"{where}: 'other_states' must be a list, not {_kind(others)}; {fix}")
     states = []
     for i, st in enumerate(others):
         ctrls = st.get("controllers") if isinstance(st, dict) else None
-        read = _read_entries(ctrls, path, f"other_states[{i}].controllers")
+        read = _read_entries(ctrls, where, fix, f"other_states[{i}].controllers")
         if set(read) != set(entries):
             raise BaselineError(
-                f"{where}: other_states[{i}] holds other entries than 'controllers'; {REBUILD}"
+                f"{where}: other_states[{i}] holds other entries than 'controllers'; {fix}"
             )
         states.append(read)
     env = data.get("environment")
@@ -671,35 +672,34 @@ def load_baseline(path: Path) -> Baseline:
     )
 
 
-def _read_entries(ctrls: Any, path: Path, key: str) -> dict[str, BaselineEntry]:
+def _read_entries(ctrls: Any, where: str, fix: str, key: str) -> dict[str, BaselineEntry]:
     """The checked entries of one measured state (``key``: where they are in the file)."""
     from .records import RecordError, read_value
 
-    where = f"baseline {path}"
     if not isinstance(ctrls, dict) or not ctrls:
-        raise BaselineError(f"{where} has no '{key}' object with entries; {REBUILD}")
+        raise BaselineError(f"{where} has no '{key}' object with entries; {fix}")
     entries = {}
     for n, e in ctrls.items():
         try:
-            entry = read_value(BaselineEntry, e, str(path), f"{key}.{n}")
+            entry = read_value(BaselineEntry, e, where, f"{key}.{n}")
         except RecordError as exc:
-            raise BaselineError(f"baseline {exc}; {REBUILD}") from None
+            raise BaselineError(f"{exc}; {fix}") from None
         for k in _POSITIVE:
             v = getattr(entry, k)
             if not (math.isfinite(v) and v > 0):
                 raise BaselineError(
-                    f"{where}: {key}.{n}.{k} = {v} must be a finite number > 0; {REBUILD}"
+                    f"{where}: {key}.{n}.{k} = {v} must be a finite number > 0; {fix}"
                 )
         runs = entry.step_cpu_runs_s
         if not runs or not all(math.isfinite(v) and v > 0 for v in runs):
             raise BaselineError(
                 f"{where}: {key}.{n}.step_cpu_runs_s = {list(runs)} must hold finite "
-                f"numbers > 0; {REBUILD}"
+                f"numbers > 0; {fix}"
             )
         if entry.timed_steps < 1 or entry.iterations < 0:
             raise BaselineError(
                 f"{where}: {key}.{n} has timed_steps {entry.timed_steps} and iterations "
-                f"{entry.iterations} (need >= 1 and >= 0); {REBUILD}"
+                f"{entry.iterations} (need >= 1 and >= 0); {fix}"
             )
         entries[str(n)] = entry
     return entries
@@ -765,7 +765,7 @@ def add_state(baseline: Path, measurement: Path) -> Baseline:
     the same code) to ``baseline``, and return the result.  Refused (GateFailed) unless it
     holds the same entries with the same deterministic figures: another state of the machine,
     not other code."""
-    base, extra = load_baseline(baseline), load_baseline(measurement)
+    base, extra = load_baseline(baseline), load_baseline(measurement, "measurement")
     if set(extra.controllers) != set(base.controllers):
         raise GateFailed(
             f"{measurement} holds other entries than the baseline {baseline}: measure all of "
@@ -809,7 +809,7 @@ def run_gate(
     t0 = time.perf_counter()
     differ: list[str] = []
     if measurement is not None:
-        saved = load_baseline(measurement)
+        saved = load_baseline(measurement, "measurement")
         now = saved.controllers
         env = saved.environment
     else:

@@ -277,6 +277,14 @@ def test_add_state_and_judge_saved_measurements(tmp_path, capsys):
     assert "relative to the other entries" in line
 
 
+@pytest.mark.parametrize("flag", ["--measurement", "--add-state"])
+def test_a_missing_saved_run_is_one_line_naming_it(tmp_path, capsys, flag):
+    path = _write(tmp_path / "baseline.json", [_state(2.5e-4, **TIMES)])
+    assert main(["regress", "--baseline", str(path), flag, str(tmp_path / "nope.json")]) == 2
+    (err,) = capsys.readouterr().err.strip().splitlines()
+    assert "measurement" in err and "--update --baseline FILE" in err
+
+
 def test_add_state_refuses_other_code_or_entries(tmp_path, capsys):
     fast = _state(2.5e-4, **TIMES)
     path = _write(tmp_path / "baseline.json", [fast])
