@@ -19,7 +19,7 @@ import tempfile
 import time
 from collections.abc import Iterator
 from contextlib import chdir, contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import SimpleNamespace
 from typing import Any
 
@@ -28,9 +28,15 @@ import numpy as np
 
 from .constraints import Limits, steer_rate_terms
 from .errors import ConfigError
+from .nlp_derivatives import ClosedFormNLP, CostDerivatives, multiple_shooting_derivatives
 from .problem import ProblemConfig, potential_of_s, shift_horizon, wrap_fast
 
 SHOOTINGS = ("single", "multiple")
+
+#: How ``nlpsol`` gets the derivatives of the plain multiple-shooting NLPs (setting
+#: ``derivatives``): ``closed``, the closed forms of :mod:`mpc_bench.nlp_derivatives`; ``ad``,
+#: CasADi's AD of the SX expressions.  Single shooting and the constrained NLPs always use AD.
+DERIVATIVES = ("closed", "ad")
 
 #: Number of parameters: x_0 (4) then ẋ_d (2).
 N_PARAM = 6
@@ -179,6 +185,10 @@ class IpoptNLP:
     N: int
     n_w: int
     n_g: int
+    #: which derivatives the solver evaluates: "closed" or "ad" (:data:`DERIVATIVES`)
+    derivatives: str = field(default="ad", kw_only=True)
+    #: the ClosedFormNLP the solver was built from, kept alive with it (CasADi holds a pointer)
+    oracle: ClosedFormNLP | None = field(default=None, kw_only=True, repr=False)
 
     def pack(self, U: np.ndarray, X: np.ndarray | None = None) -> np.ndarray:
         """w from U (N, 2) and, in multiple shooting, the states x_1..x_N (N, 4)."""
@@ -244,6 +254,57 @@ def nlp_problem(x, p, f, g) -> dict[str, Any]:
     return {"x": x, "p": p, "f": ca.cse(f), "g": ca.cse(g)}
 
 
+def check_derivatives(derivatives: str) -> str:
+    """``derivatives`` if it is one of :data:`DERIVATIVES`, else a one-line ConfigError."""
+    if derivatives not in DERIVATIVES:
+        raise ConfigError(
+            f"derivatives = {derivatives!r} is unknown; use one of {', '.join(DERIVATIVES)}"
+        )
+    return derivatives
+
+
+@dataclass(frozen=True)
+class NLPTerms:
+    """An NLP before ``nlpsol``: decision x, parameters p, cost f, constraints g, and the
+    closed-form derivatives of f when the transcription has them (multiple shooting)."""
+
+    x: Any
+    p: Any
+    f: Any
+    g: Any
+    closed_form: CostDerivatives | None = None
+
+    def problem(self, derivatives: str, name: str) -> dict[str, Any] | ClosedFormNLP:
+        """What ``nlpsol`` takes: the problem dict of :func:`nlp_problem` (CasADi's AD), or a
+        :class:`~mpc_bench.nlp_derivatives.ClosedFormNLP` for ``derivatives = "closed"`` where
+        there is a closed form."""
+        prob = nlp_problem(self.x, self.p, self.f, self.g)
+        if check_derivatives(derivatives) == "ad" or self.closed_form is None:
+            return prob
+        return ClosedFormNLP(name, prob["x"], prob["p"], prob["f"], prob["g"], self.closed_form)
+
+
+#: the ``nlpsol`` options of CasADi's jit (:func:`jit_options`)
+_JIT_KEYS = ("jit", "compiler", "jit_cleanup", "jit_options")
+
+
+def nlpsol_of(name: str, plugin: str, terms: NLPTerms, derivatives: str, opts: dict[str, Any]):
+    """(solver, derivatives used, the ClosedFormNLP to keep alive with it or None).
+
+    With a ClosedFormNLP, jit options (:func:`jit_options`) compile each derived function on
+    its own (``common_options``): ``nlpsol``'s own jit writes C for its NLP Function as well,
+    which a ``casadi.Callback`` cannot be."""
+    problem = terms.problem(derivatives, name)
+    if isinstance(problem, ClosedFormNLP) and opts.get("jit"):
+        jit = {k: opts[k] for k in _JIT_KEYS if k in opts}
+        opts = {k: v for k, v in opts.items() if k not in jit}
+        opts["common_options"] = {**opts.get("common_options", {}), **jit}
+    solver = ca.nlpsol(name, plugin, problem, opts)
+    if isinstance(problem, ClosedFormNLP):
+        return solver, "closed", problem
+    return solver, "ad", None
+
+
 def build_ipopt_nlp(
     cfg: ProblemConfig,
     C,
@@ -253,6 +314,7 @@ def build_ipopt_nlp(
     max_iter: int = 3000,
     warm_start: bool = True,
     options: dict[str, Any] | None = None,
+    derivatives: str = "closed",
 ) -> IpoptNLP:
     """IPOPT on the *smoothed* cost of docs/problem.md with p = (x_0, ẋ_d); silent, timed, never
     raising.
@@ -261,7 +323,11 @@ def build_ipopt_nlp(
     ``warm_start`` sets ``warm_start_init_point`` so IPOPT takes the given duals (lam_x0, lam_g0)
     as well as the primal start.  The Hessian is exact (the smoothed potential is C²).
     ``options`` are extra ``nlpsol`` options merged last (e.g. ``{"ipopt.max_iter": 2}``).
+    ``derivatives`` (:data:`DERIVATIVES`): in multiple shooting, ``closed`` gives IPOPT the
+    closed-form gradient and Hessian (:mod:`mpc_bench.nlp_derivatives`); single shooting
+    always takes CasADi's AD.
     """
+    check_derivatives(derivatives)
     if shooting not in SHOOTINGS:
         raise ConfigError(f"shooting = {shooting!r} is unknown; use single or multiple")
     N = cfg.N
@@ -271,17 +337,21 @@ def build_ipopt_nlp(
     Um = ca.reshape(Uw, 2, N)  # column k is u_k; matches numpy U.ravel() (row-major)
     if shooting == "single":
         J = cost_expr(cfg, C, x0, xd, Um.T)
-        w, g = Uw, ca.SX(0, 1)
+        terms = NLPTerms(Uw, p, J, ca.SX(0, 1))
     else:
         Xw = ca.SX.sym("X", 4 * N)
         Xm = ca.reshape(Xw, 4, N)  # column k is x_{k+1}
-        J, defects = multiple_shooting_terms(
-            cfg, C, x0, xd, [Um[:, k] for k in range(N)], [Xm[:, k] for k in range(N)]
+        us, xs = [Um[:, k] for k in range(N)], [Xm[:, k] for k in range(N)]
+        J, defects = multiple_shooting_terms(cfg, C, x0, xd, us, xs)
+        # w = (vec U, x_1 … x_N): u_k at 2k, x_{k+1} at 2N + 4k
+        closed = multiple_shooting_derivatives(
+            cfg, C, xd, us, xs, range(0, 2 * N, 2), range(2 * N, 6 * N, 4), 6 * N
         )
-        w, g = ca.vertcat(Uw, Xw), ca.vertcat(*defects)
+        terms = NLPTerms(ca.vertcat(Uw, Xw), p, J, ca.vertcat(*defects), closed)
     opts = ipopt_options(tol, max_iter, warm_start, options)
-    solver = ca.nlpsol(f"ipopt_{shooting}", "ipopt", nlp_problem(w, p, J, g), opts)
-    return IpoptNLP(solver, shooting, N, int(w.numel()), int(g.numel()))
+    solver, used, oracle = nlpsol_of(f"ipopt_{shooting}", "ipopt", terms, derivatives, opts)
+    n_w, n_g = int(terms.x.numel()), int(terms.g.numel())
+    return IpoptNLP(solver, shooting, N, n_w, n_g, derivatives=used, oracle=oracle)
 
 
 # ----------------------------------------------------------------------------- the constrained NLP
@@ -483,6 +553,10 @@ class StageNLP:
     N: int
     n_w: int
     n_g: int
+    #: which derivatives the solver evaluates: "closed" or "ad" (:data:`DERIVATIVES`)
+    derivatives: str = field(default="ad", kw_only=True)
+    #: the ClosedFormNLP the solver was built from, kept alive with it (CasADi holds a pointer)
+    oracle: ClosedFormNLP | None = field(default=None, kw_only=True, repr=False)
 
     def pack(self, U: np.ndarray, X: np.ndarray) -> np.ndarray:
         """w from U (N, 2) and the states x_1..x_N (N, 4)."""
@@ -494,17 +568,22 @@ class StageNLP:
         return rows[:, :2].copy(), rows[:, 2:].copy()
 
 
-def stage_ordered_nlp(cfg: ProblemConfig, C) -> dict[str, Any]:
-    """The ``nlpsol`` problem dict {x, p, f, g} of :class:`StageNLP`'s layout, p = (x_0, ẋ_d).
+def stage_ordered_nlp(cfg: ProblemConfig, C) -> NLPTerms:
+    """The NLP of :class:`StageNLP`'s layout, p = (x_0, ẋ_d), with its closed-form derivatives.
 
     Cost and defects come from :func:`multiple_shooting_terms`, as in :func:`build_ipopt_nlp`.
     """
+    N = cfg.N
     p = ca.SX.sym("p", N_PARAM)
-    us = [ca.SX.sym(f"u_{k}", 2) for k in range(cfg.N)]
-    xs = [ca.SX.sym(f"x_{k + 1}", 4) for k in range(cfg.N)]
+    us = [ca.SX.sym(f"u_{k}", 2) for k in range(N)]
+    xs = [ca.SX.sym(f"x_{k + 1}", 4) for k in range(N)]
     J, defects = multiple_shooting_terms(cfg, C, p[:4], p[4:], us, xs)
     w = ca.vertcat(*[v for pair in zip(us, xs, strict=True) for v in pair])
-    return nlp_problem(w, p, J, ca.vertcat(*defects))
+    # row k of w.reshape(N, 6) is (u_k, x_{k+1}): u_k at 6k, x_{k+1} at 6k + 2
+    closed = multiple_shooting_derivatives(
+        cfg, C, p[4:], us, xs, range(0, 6 * N, 6), range(2, 6 * N, 6), 6 * N
+    )
+    return NLPTerms(w, p, J, ca.vertcat(*defects), closed)
 
 
 def build_fatrop_nlp(
@@ -514,6 +593,7 @@ def build_fatrop_nlp(
     *,
     max_iter: int = 3000,
     options: dict[str, Any] | None = None,
+    derivatives: str = "closed",
 ) -> StageNLP:
     """fatrop on the *smoothed* cost, stage-ordered (:class:`StageNLP`); silent, timed, never
     raising.
@@ -524,18 +604,18 @@ def build_fatrop_nlp(
     nx = (4, …), nu = (2, …) and the same iterates (docs/solvers.md); the parameter form needs no
     bounds.  ``options`` are extra ``nlpsol`` options merged last; a ``"fatrop"`` dict in them
     is merged into fatrop's own options.  fatrop checks its own options only when it solves
-    (an unknown one raises then, not here).
+    (an unknown one raises then, not here).  ``derivatives`` as in :func:`build_ipopt_nlp`.
     """
     tol = float(tol)
     if not (tol > 0 and math.isfinite(tol)):
         raise ConfigError(f"fatrop tolerance {tol!r} must be a finite number > 0")
-    prob = stage_ordered_nlp(cfg, C)
+    terms = stage_ordered_nlp(cfg, C)
     extra = dict(options or {})
     fatrop_opts = {"print_level": 0, "tol": tol, "max_iter": int(max_iter)}
     fatrop_opts.update(extra.pop("fatrop", {}))
     opts: dict[str, Any] = {
         "structure_detection": "auto",
-        "equality": [True] * int(prob["g"].numel()),
+        "equality": [True] * int(terms.g.numel()),
         "print_time": False,
         "record_time": True,
         "error_on_fail": False,
@@ -543,8 +623,9 @@ def build_fatrop_nlp(
         "fatrop": fatrop_opts,
         **extra,
     }
-    solver = ca.nlpsol("fatrop_stage", "fatrop", prob, opts)
-    return StageNLP(solver, cfg.N, int(prob["x"].numel()), int(prob["g"].numel()))
+    solver, used, oracle = nlpsol_of("fatrop_stage", "fatrop", terms, derivatives, opts)
+    n_w, n_g = int(terms.x.numel()), int(terms.g.numel())
+    return StageNLP(solver, cfg.N, n_w, n_g, derivatives=used, oracle=oracle)
 
 
 @dataclass

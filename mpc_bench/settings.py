@@ -13,6 +13,7 @@ import math
 from dataclasses import dataclass, fields
 from typing import Any
 
+from .casadi_model import DERIVATIVES
 from .constraints import CONSTRAINTS, SLACK_WEIGHT, U_MAX
 from .controllers.pmp_limits import AL_PENALTY, AL_PENALTY_MAX
 from .errors import ConfigError
@@ -180,6 +181,17 @@ _OTHER = [
         "low (1e-3) | mid (1e-6) | high (1e-9)",
         str,
         choices=("low", "mid", "high"),
+        scope="nlp",
+    ),
+    Setting(
+        "derivatives",
+        "closed",
+        "-",
+        "derivatives the NLP solvers evaluate (ipopt, fatrop and their -jit variants): closed "
+        "(closed-form gradient and Hessian, multiple shooting) | ad (CasADi's AD); single "
+        "shooting and the constrained variant always use ad",
+        str,
+        choices=DERIVATIVES,
         scope="nlp",
     ),
     # --- sqp

@@ -119,7 +119,7 @@ def test_stage_ordered_layout_and_structure():
     x0, xd = rng.normal(size=4), rng.normal(size=2)
     import casadi as ca
 
-    f = ca.Function("fg", [prob["x"], prob["p"]], [prob["f"], prob["g"]])
+    f = ca.Function("fg", [prob.x, prob.p], [prob.f, prob.g])
     Jv, gv = f(c.nlp.pack(U, PROBLEM.predict(x0, U)[1:]), np.r_[x0, xd])
     assert float(Jv) == pytest.approx(PROBLEM.cost(x0, xd, U), rel=1e-13)
     assert np.abs(np.asarray(gv)).max() < 1e-12  # predicted states: no defect
@@ -265,6 +265,27 @@ def test_ipopt_jit_reuses_the_compiled_solver(jit):
     assert second.jit_cached and second.nlp is jit.nlp
     other = build_controller("ipopt-jit", {**SETTINGS, "N": 4, "tol": "low"}, ROBOT)
     assert not other.jit_cached  # another problem (horizon, tolerance): compiled anew
+
+
+@pytest.mark.parametrize("name", ["ipopt-jit", "fatrop-jit"])
+def test_jit_cache_tells_the_derivatives_apart(name, monkeypatch):
+    """The closed-form and the AD build of one problem are two compiled solvers: the cache
+    key holds the ``derivatives`` setting (no compile here: the key is caught on its way)."""
+    keys = []
+
+    class Caught(Exception):
+        pass
+
+    def catch(key, build, compiler):
+        keys.append(key)
+        raise Caught
+
+    monkeypatch.setattr(jit_mod, "jit_cached", catch)
+    for derivatives in ("closed", "ad", "closed"):
+        with pytest.raises(Caught):
+            build_controller(name, {**SETTINGS, "derivatives": derivatives}, ROBOT)
+    assert keys[0] != keys[1] and keys[0] == keys[2]
+    assert "closed" in keys[0] and "ad" in keys[1]
 
 
 def test_ipopt_jit_unavailable_without_a_compiler(monkeypatch):

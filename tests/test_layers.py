@@ -30,6 +30,7 @@ LOWER_LAYERS: list[tuple[str, ...]] = [
     ("robot",),
     ("problem",),
     ("constraints",),  # the constrained variant: the robot's limits on the problem's plans
+    ("nlp_derivatives",),  # closed-form derivatives of the NLPs, handed to nlpsol
     ("casadi_model",),
     # compiled kernels: toolchain and cache, loader, builder, then the controllers' steps
     ("codegen.toolchain", "codegen.cache", "codegen.kernel"),

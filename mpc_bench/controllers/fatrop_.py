@@ -46,6 +46,7 @@ from ..casadi_model import (
     StageNLP,
     build_fatrop_limits_nlp,
     build_fatrop_nlp,
+    check_derivatives,
     map_fatrop_status,
 )
 from .base import Controller, Pending, StepResult, shift_plan
@@ -68,6 +69,7 @@ class FatropController(Controller):
 
     def _read_settings(self) -> None:
         self.tol_profile, self.tol = tol_profile(self.settings)
+        self.derivatives = check_derivatives(str(self.settings.get("derivatives", "closed")))
 
     def _build(self) -> None:
         self._read_settings()
@@ -79,7 +81,12 @@ class FatropController(Controller):
         if self.limits is not None:
             return self._build_limits_nlp(options)
         return build_fatrop_nlp(
-            self.cfg, self.eval_problem.C, self.tol, max_iter=MAX_ITER, options=options
+            self.cfg,
+            self.eval_problem.C,
+            self.tol,
+            max_iter=MAX_ITER,
+            options=options,
+            derivatives=self.derivatives,
         )
 
     def _build_with(self, nlp: StageNLP | StageLimitsNLP) -> None:

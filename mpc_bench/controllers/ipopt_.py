@@ -40,6 +40,7 @@ from ..casadi_model import (
     SolverCall,
     build_ipopt_limits_nlp,
     build_ipopt_nlp,
+    check_derivatives,
     map_status,
 )
 from ..errors import ConfigError
@@ -89,6 +90,7 @@ class IpoptController(Controller):
     def _read_settings(self) -> None:
         self.shooting = str(self.settings.get("shooting", "multiple"))
         self.tol_profile, self.tol = tol_profile(self.settings)
+        self.derivatives = check_derivatives(str(self.settings.get("derivatives", "closed")))
 
     def _build(self) -> None:
         self._read_settings()
@@ -117,6 +119,7 @@ class IpoptController(Controller):
             max_iter=MAX_ITER,
             warm_start=True,
             options=options,
+            derivatives=self.derivatives,
         )
 
     def _build_with(self, nlp) -> None:

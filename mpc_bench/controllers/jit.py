@@ -26,8 +26,9 @@ from ..errors import SolverNotFound
 JIT_FLAGS: tuple[str, ...] = ("-O1",)
 
 #: Compiled NLPs of this process, by everything that defines them (controller, problem
-#: numbers, singular points, shooting, tolerance, limits, options, compiler, flags).  At most
-#: :data:`JIT_CACHE_SIZE`, the least recently used dropped first: each holds a loaded library.
+#: numbers, singular points, shooting, tolerance, derivatives, limits, options, compiler,
+#: flags).  At most :data:`JIT_CACHE_SIZE`, the least recently used dropped first: each holds
+#: a loaded library.
 _JIT_CACHE: OrderedDict[tuple, Any] = OrderedDict()
 JIT_CACHE_SIZE = 8
 
@@ -70,6 +71,7 @@ class JitBuild:
     limits: Any
     limits_cfg: Any
     tol_profile: str
+    derivatives: str
     _extra_options: dict[str, Any]
     _read_settings: Callable[[], None]
     _build_nlp: Callable[[], Any]
@@ -95,6 +97,7 @@ class JitBuild:
             repr(self.cfg),
             np.asarray(self.eval_problem.C, dtype=float).tobytes(),
             self.tol_profile,
+            self.derivatives,
             # the constrained NLP also depends on the limits and on the wheel positions
             repr(self.limits_cfg),
             None
