@@ -174,6 +174,25 @@ def test_fatrop_warm_start_by_shift():
     assert n_warm < n_cold
 
 
+def test_fatrop_warm_start_from_the_buffer_is_the_shift_of_the_solution():
+    """After a successful step the next warm start is one product from the solution buffer:
+    the definition (shift_plan of the plan, warm_states of the states) applied to the
+    solution, to rounding; on any vector, too."""
+    from mpc_bench.controllers.base import shift_plan
+    from mpc_bench.controllers.ipopt_ import warm_states
+
+    c = FatropController(SETTINGS, ROBOT)
+    (x0, target), (x1, _) = _cases(2)[:2]
+    assert c.step(x0, target).status == "ok" and c._X is not None
+    U, X = c.nlp.unpack(c._call.x)
+    U_warm = shift_plan(U)
+    want = c.nlp.pack(U_warm, warm_states(PROBLEM, X, x1, U_warm))
+    c.step(x1, target)
+    np.testing.assert_allclose(c._call.x0, want, rtol=1e-15, atol=1e-15)
+    v = np.random.default_rng(5).normal(size=c.nlp.n_w)
+    np.testing.assert_allclose(c._warm_shift @ v, c._warm_start_of(v), atol=1e-15)
+
+
 def test_fatrop_status_mapping():
     assert map_fatrop_status(0) == "ok"
     assert map_fatrop_status(1) == "max_iter"
@@ -208,8 +227,10 @@ def test_fatrop_non_finite_solution_is_a_failed_step(monkeypatch):
     solve = c._call._eval
 
     def from_nan():  # a NaN start makes fatrop return NaN with status 0
+        given = c._call.x0.copy()
         c._call.x0[:] = np.nan
         solve()
+        c._call.x0[:] = given  # a solver leaves its input buffer as it was given
 
     monkeypatch.setattr(c._call, "_eval", from_nan)
     res = c.step(x0, target)
@@ -369,8 +390,10 @@ def test_fatrop_jit_failed_solve_is_recorded(fatrop_jit, capfd, tmp_path, monkey
     solve = fatrop_jit._call._eval
 
     def from_nan():
+        given = fatrop_jit._call.x0.copy()
         fatrop_jit._call.x0[:] = np.nan
         solve()
+        fatrop_jit._call.x0[:] = given  # a solver leaves its input buffer as it was given
 
     monkeypatch.setattr(fatrop_jit._call, "_eval", from_nan)
     nan = fatrop_jit.step(x0, target)

@@ -151,6 +151,33 @@ def test_warm_start_uses_shifted_duals():
     np.testing.assert_array_equal(shifted[-4:], lam_g[-4:])
 
 
+@pytest.mark.parametrize("shooting", ["single", "multiple"])
+def test_warm_start_from_the_buffers_is_the_shift_of_the_solution(shooting):
+    """After a successful step the next warm start is one product from the solution buffers
+    (primal and duals): the same as the definition (shift_plan, warm_states, the NLP's dual
+    shifts) applied to the solution, to rounding; after a failure the definition is used."""
+    from mpc_bench.controllers.base import shift_plan
+    from mpc_bench.controllers.ipopt_ import warm_states
+
+    ctrl = _ctrl(shooting=shooting)
+    nlp, call = ctrl.nlp, ctrl._call
+    (x0, target), (x1, _) = _hard_cases(2)
+    first = ctrl.step(x0, target)
+    assert first.status == "ok" and ctrl._in_buffer
+    w, lam_x, lam_g = call.x.copy(), call.lam_x.copy(), call.lam_g.copy()
+    U, X = nlp.unpack(w)
+    U_warm = shift_plan(U)
+    X_warm = None if X is None else warm_states(PROBLEM, X, x1, U_warm)
+    ctrl.step(x1, target)  # reads its warm start from the buffers, then solves
+    np.testing.assert_allclose(call.x0, nlp.pack(U_warm, X_warm), rtol=1e-15, atol=1e-15)
+    np.testing.assert_array_equal(call.lam_x0, nlp.shift_lam_x(lam_x))
+    np.testing.assert_array_equal(call.lam_g0, nlp.shift_lam_g(lam_g))
+    rng = np.random.default_rng(4)  # the matrices are the maps on any vector, too
+    v = rng.normal(size=nlp.n_w)
+    np.testing.assert_allclose(ctrl._warm_shift @ v, ctrl._warm_start_of(v), atol=1e-15)
+    np.testing.assert_array_equal(ctrl._lam_x_shift @ v, nlp.shift_lam_x(v))
+
+
 def test_tol_profiles():
     assert TOL_PROFILES == {"low": 1e-3, "mid": 1e-6, "high": 1e-9}
     for name, tol in TOL_PROFILES.items():

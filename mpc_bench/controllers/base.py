@@ -74,7 +74,8 @@ class Pending:
     status: str
     iterations: int
     solver_time_s: float
-    info: dict[str, Any]
+    #: None when the bookkeeping fills the record's info after the clocks stop
+    info: dict[str, Any] | None
     bookkeeping: Callable[[StepResult], None] | None = None
 
 

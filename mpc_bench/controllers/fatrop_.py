@@ -50,7 +50,7 @@ from ..casadi_model import (
     map_fatrop_status,
 )
 from .base import Controller, Pending, StepResult, shift_plan
-from .ipopt_ import MAX_ITER, tol_profile, warm_states
+from .ipopt_ import MAX_ITER, linear_map, tol_profile, warm_states
 from .jit import JitBuild
 
 
@@ -102,6 +102,16 @@ class FatropController(Controller):
         #: layout)
         self._w0_rows = self._call.x0.reshape(self.cfg.N, 6)
         self._w_rows = self._call.x.reshape(self.cfg.N, 6)
+        #: the warm start from a solution as one matrix: w0 = warm_shift @ w (linear_map of
+        #: the shift of the plan, shift_plan, and of the states, warm_states, in StageNLP's
+        #: layout)
+        self._warm_shift = linear_map(self._warm_start_of, self.nlp.n_w)
+
+    def _warm_start_of(self, w: np.ndarray) -> np.ndarray:
+        """The warm start (StageNLP's layout) that follows the solution w."""
+        U, X = self.nlp.unpack(w)
+        U_warm = shift_plan(U)
+        return self.nlp.pack(U_warm, warm_states(self.eval_problem, X, None, U_warm))
 
     def _reset(self) -> None:
         self._U = np.zeros((self.cfg.N, 2))
@@ -117,27 +127,39 @@ class FatropController(Controller):
         if self.limits is not None:
             return self._solve_limits(x0, xdot_d)
         call = self._call
-        U_warm = shift_plan(self._U)
-        X_warm = warm_states(self.eval_problem, self._X, x0, U_warm)
-        # the stage-ordered warm start (StageNLP.pack) written into the call's input buffer
-        self._w0_rows[:, :2] = U_warm
-        self._w0_rows[:, 2:] = X_warm
+        if self._X is None:
+            # no solution to start from (first step, reset, fallback): the shifted plan and
+            # the states it predicts, in StageNLP's layout
+            U_warm = shift_plan(self._U)
+            self._w0_rows[:, :2] = U_warm
+            self._w0_rows[:, 2:] = warm_states(self.eval_problem, None, x0, U_warm)
+        else:
+            # the previous solution, still in the solution buffer, shifted into the input
+            # buffer by one product (the same warm start: tests/test_fatrop.py)
+            np.matmul(self._warm_shift, call.x, out=call.x0)
         call.p[:4] = x0
         call.p[4:] = xdot_d
         raw, iters, t_solver, t_fatrop, solved, book = self._run(call)
         status = map_fatrop_status(raw)
         if solved and status != "failed" and not np.isfinite(call.x).all():
             status = "failed"
-        info = {"solver_status": str(raw), "tol": self.tol_profile, "fatrop_time_s": t_fatrop}
+        info: dict[str, Any] | None = None  # a success's are records: made by _read_stats
         if solved and status != "failed":
             # StageNLP's layout, as views: the next warm start is read before the next call
             self._U, self._X = self._w_rows[:, :2], self._w_rows[:, 2:]
+            if book is None:  # max_iter: its records were read here
+                info = self._info(raw, t_fatrop)
         else:
-            # Defined fallback (docs/faults.md): the shifted previous plan.
-            self._U, self._X = U_warm, None
-            info["fallback"] = "shifted previous plan"
+            # Defined fallback (docs/faults.md): the shifted previous plan (the inputs of the
+            # warm start just used).
+            self._U, self._X = self._w0_rows[:, :2].copy(), None
+            info = {**self._info(raw, t_fatrop), "fallback": "shifted previous plan"}
         self._pending = Pending(xdot_d, self._U, status, iters, t_solver, info, book)
         return None
+
+    def _info(self, raw: Any, t_fatrop: float) -> dict[str, Any]:
+        """A step's ``info``: fatrop's status, the tolerance profile, fatrop's own time."""
+        return {"solver_status": str(raw), "tol": self.tol_profile, "fatrop_time_s": t_fatrop}
 
     def _run(self, call: SolverCall) -> tuple[Any, int, float, float, bool, Any]:
         """Solve from the call's inputs: (raw status, iterations, solver wall time [s], fatrop's
@@ -167,7 +189,8 @@ class FatropController(Controller):
         own time, from the last call made (plain or constrained NLP)."""
         stats = self._last_call.stats()
         res.iterations = int(stats.get("iter_count", 0))
-        res.info["fatrop_time_s"] = float(stats.get("fatrop", {}).get("time_total", math.nan))
+        t_fatrop = float(stats.get("fatrop", {}).get("time_total", math.nan))
+        res.info.update(self._info(stats.get("return_status", 0), t_fatrop))
 
     # ------------------------------------------------------------ the constrained variant
     # Kept apart from the plain path above (docs/constraints.md): the plain NLP and its

@@ -30,6 +30,7 @@ JIT-compiled to C when it is built; it is unavailable without a C compiler.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -62,6 +63,15 @@ def tol_profile(settings: dict[str, Any]) -> tuple[str, float]:
     if profile not in TOL_PROFILES:
         raise ConfigError(f"setting tol = {profile!r} is not one of: {', '.join(TOL_PROFILES)}")
     return profile, TOL_PROFILES[profile]
+
+
+def linear_map(fn: Callable[[np.ndarray], np.ndarray], n: int) -> np.ndarray:
+    """The matrix of a linear map of R^n given as a function: column j is fn(e_j).
+
+    How the NLP controllers turn their warm start (a shift of the previous solution, written
+    once in :func:`shift_plan`, :func:`warm_states` and the NLP's layout) into one
+    matrix-vector product from the solver's solution buffer into its input buffer."""
+    return np.column_stack([fn(e) for e in np.eye(n)])
 
 
 def warm_states(problem, X_prev: np.ndarray | None, x0, U_warm) -> np.ndarray:
@@ -134,6 +144,21 @@ class IpoptController(Controller):
         if self._limits_nlp:
             for name in ("lbx", "ubx", "lbg", "ubg"):
                 getattr(self._call, name)[:] = getattr(nlp, name)
+        else:
+            #: the plain NLP's warm start from a solution as matrices (linear_map): primal
+            #: w0 = S w (shift_plan, warm_states in IpoptNLP's layout), duals by the NLP's
+            #: shifts; one product each from the solution buffers into the input buffers
+            self._warm_shift = linear_map(self._warm_start_of, nlp.n_w)
+            self._lam_x_shift = linear_map(nlp.shift_lam_x, nlp.n_w)
+            self._lam_g_shift = linear_map(nlp.shift_lam_g, nlp.n_g) if nlp.n_g else None
+
+    def _warm_start_of(self, w: np.ndarray) -> np.ndarray:
+        """The primal warm start (IpoptNLP's layout) that follows the solution w."""
+        U, X = self.nlp.unpack(w)
+        U_warm = shift_plan(U)
+        if X is None:
+            return self.nlp.pack(U_warm)
+        return self.nlp.pack(U_warm, warm_states(self.eval_problem, X, None, U_warm))
 
     def _reset(self) -> None:
         N = self.cfg.N
@@ -144,6 +169,9 @@ class IpoptController(Controller):
         self._lam_g = np.zeros(self.nlp.n_g)
         #: slack S (N, M) of the previous plan (constrained variant)
         self._S: np.ndarray | None = None
+        #: the plain NLP's last solve succeeded: its solution and duals are in the call's
+        #: output buffers, where the next warm start is read from
+        self._in_buffer = False
 
     def _warm_states(self, x0, U_warm) -> np.ndarray:
         return warm_states(self.eval_problem, self._X, x0, U_warm)
@@ -162,17 +190,25 @@ class IpoptController(Controller):
         """The timed step: warm start, solve, outcome; :meth:`Controller._record` makes the
         StepResult (the plan copied out of the solution buffer) after the clocks stop."""
         nlp, call = self.nlp, self._call
-        U_warm = shift_plan(self._U)
-        X_warm = self._warm_states(x0, U_warm) if nlp.shooting == "multiple" else None
-        if self._limits_nlp:
-            call.x0[:] = nlp.pack(U_warm, X_warm, self._warm_slack(x0, U_warm, X_warm))
+        if self._in_buffer:
+            # the previous solution and duals, still in the output buffers, shifted into the
+            # input buffers by one product each (the same warm start: tests/test_ipopt.py)
+            np.matmul(self._warm_shift, call.x, out=call.x0)
+            np.matmul(self._lam_x_shift, call.lam_x, out=call.lam_x0)
+            if self._lam_g_shift is not None:
+                np.matmul(self._lam_g_shift, call.lam_g, out=call.lam_g0)
         else:
-            call.x0[:] = nlp.pack(U_warm, X_warm)
+            U_warm = shift_plan(self._U)
+            X_warm = self._warm_states(x0, U_warm) if nlp.shooting == "multiple" else None
+            if self._limits_nlp:
+                call.x0[:] = nlp.pack(U_warm, X_warm, self._warm_slack(x0, U_warm, X_warm))
+            else:
+                call.x0[:] = nlp.pack(U_warm, X_warm)
+            call.lam_x0[:] = nlp.shift_lam_x(self._lam_x)
+            if nlp.n_g:
+                call.lam_g0[:] = nlp.shift_lam_g(self._lam_g)
         call.p[:4] = x0
         call.p[4:] = xdot_d
-        call.lam_x0[:] = nlp.shift_lam_x(self._lam_x)
-        if nlp.n_g:
-            call.lam_g0[:] = nlp.shift_lam_g(self._lam_g)
         raw, iters, t_solver, solved, book = "unknown", 0, math.nan, False, None
         if not np.isfinite(call.p).all():  # p = (x0, xdot_d)
             raw = "not solved: non-finite x0 or xdot_d"  # IPOPT would only fail on it
@@ -199,11 +235,8 @@ class IpoptController(Controller):
             U, X = nlp.unpack(w)
             if not (np.isfinite(w).all() and np.isfinite(lam_x).all() and np.isfinite(lam_g).all()):
                 status, U = "failed", None
-        info: dict[str, Any] = {
-            "solver_status": raw,
-            "shooting": nlp.shooting,
-            "tol": self.tol_profile,
-        }
+        # a success's info is a record, made by _read_stats after the clocks stop
+        info: dict[str, Any] = {} if book is not None and U is not None else self._info(raw)
         if U is not None and isinstance(nlp, LimitsNLP):
             assert self.limits is not None
             # IPOPT relaxes its bounds by 1e-8 (bound_relax_factor): the plan is put back in
@@ -212,25 +245,32 @@ class IpoptController(Controller):
             self._S = np.maximum(nlp.slack(w), 0.0)
             info["solver_slack_sum"] = float(self._S.sum())
         if U is None:
-            # Defined fallback (docs/faults.md): the shifted previous plan, duals forgotten.
-            U = U_warm
+            # Defined fallback (docs/faults.md): the shifted previous plan (the inputs of the
+            # warm start just used), duals forgotten.
+            U = nlp.unpack(call.x0)[0].copy()
+            self._in_buffer = False
             self._X = None
             self._lam_x = np.zeros(nlp.n_w)
             self._lam_g = np.zeros(nlp.n_g)
             self._S = None
             info["fallback"] = "shifted previous plan"
         else:
+            self._in_buffer = not self._limits_nlp
             self._X = X
             self._lam_x, self._lam_g = lam_x, lam_g
         self._U = U
-        self._pending = Pending(xdot_d, U, status, iters, t_solver, info, book)
+        self._pending = Pending(xdot_d, U, status, iters, t_solver, info or None, book)
         return None
+
+    def _info(self, raw: str) -> dict[str, Any]:
+        """A step's ``info``: IPOPT's status, the shooting, the tolerance profile."""
+        return {"solver_status": raw, "shooting": self.nlp.shooting, "tol": self.tol_profile}
 
     def _read_stats(self, res: StepResult) -> None:
         """The records of a successful solve (StepResult.bookkeeping): iterations, status."""
         stats = self._call.stats()
         res.iterations = int(stats.get("iter_count", 0))
-        res.info["solver_status"] = str(stats.get("return_status", "unknown"))
+        res.info.update(self._info(str(stats.get("return_status", "unknown"))))
 
 
 class IpoptJitController(JitBuild, IpoptController):
