@@ -188,8 +188,8 @@ _OTHER = [
         "closed",
         "-",
         "derivatives the NLP solvers evaluate (ipopt, fatrop and their -jit variants): closed "
-        "(closed-form gradient and Hessian, multiple shooting) | ad (CasADi's AD); single "
-        "shooting and the constrained variant always use ad",
+        "(the Lagrangian's Hessian and fatrop's cost gradient in closed form, multiple "
+        "shooting) | ad (CasADi's AD); single shooting and the constrained variant always use ad",
         str,
         choices=DERIVATIVES,
         scope="nlp",
