@@ -179,7 +179,7 @@ def test_fatrop_warm_start_from_the_buffer_is_the_shift_of_the_solution():
     the definition (shift_plan of the plan, warm_states of the states) applied to the
     solution, to rounding; on any vector, too."""
     from mpc_bench.controllers.base import shift_plan
-    from mpc_bench.controllers.ipopt_ import warm_states
+    from mpc_bench.controllers.ipopt_ import warm_start_of, warm_states
 
     c = FatropController(SETTINGS, ROBOT)
     (x0, target), (x1, _) = _cases(2)[:2]
@@ -190,7 +190,7 @@ def test_fatrop_warm_start_from_the_buffer_is_the_shift_of_the_solution():
     c.step(x1, target)
     np.testing.assert_allclose(c._call.x0, want, rtol=1e-15, atol=1e-15)
     v = np.random.default_rng(5).normal(size=c.nlp.n_w)
-    np.testing.assert_allclose(c._warm_shift @ v, c._warm_start_of(v), atol=1e-15)
+    np.testing.assert_allclose(c._warm_shift @ v, warm_start_of(c.nlp, PROBLEM, v), atol=1e-15)
 
 
 def test_fatrop_status_mapping():

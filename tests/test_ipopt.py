@@ -157,7 +157,7 @@ def test_warm_start_from_the_buffers_is_the_shift_of_the_solution(shooting):
     (primal and duals): the same as the definition (shift_plan, warm_states, the NLP's dual
     shifts) applied to the solution, to rounding; after a failure the definition is used."""
     from mpc_bench.controllers.base import shift_plan
-    from mpc_bench.controllers.ipopt_ import warm_states
+    from mpc_bench.controllers.ipopt_ import warm_start_of, warm_states
 
     ctrl = _ctrl(shooting=shooting)
     nlp, call = ctrl.nlp, ctrl._call
@@ -174,7 +174,7 @@ def test_warm_start_from_the_buffers_is_the_shift_of_the_solution(shooting):
     np.testing.assert_array_equal(call.lam_g0, nlp.shift_lam_g(lam_g))
     rng = np.random.default_rng(4)  # the matrices are the maps on any vector, too
     v = rng.normal(size=nlp.n_w)
-    np.testing.assert_allclose(ctrl._warm_shift @ v, ctrl._warm_start_of(v), atol=1e-15)
+    np.testing.assert_allclose(ctrl._warm_shift @ v, warm_start_of(nlp, PROBLEM, v), atol=1e-15)
     np.testing.assert_array_equal(ctrl._lam_x_shift @ v, nlp.shift_lam_x(v))
 
 

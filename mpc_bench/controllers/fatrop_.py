@@ -50,7 +50,7 @@ from ..casadi_model import (
     map_fatrop_status,
 )
 from .base import Controller, Pending, StepResult, shift_plan
-from .ipopt_ import MAX_ITER, linear_map, tol_profile, warm_states
+from .ipopt_ import MAX_ITER, tol_profile, warm_shift_matrix, warm_states
 from .jit import JitBuild
 
 
@@ -102,16 +102,8 @@ class FatropController(Controller):
         #: layout)
         self._w0_rows = self._call.x0.reshape(self.cfg.N, 6)
         self._w_rows = self._call.x.reshape(self.cfg.N, 6)
-        #: the warm start from a solution as one matrix: w0 = warm_shift @ w (linear_map of
-        #: the shift of the plan, shift_plan, and of the states, warm_states, in StageNLP's
-        #: layout)
-        self._warm_shift = linear_map(self._warm_start_of, self.nlp.n_w)
-
-    def _warm_start_of(self, w: np.ndarray) -> np.ndarray:
-        """The warm start (StageNLP's layout) that follows the solution w."""
-        U, X = self.nlp.unpack(w)
-        U_warm = shift_plan(U)
-        return self.nlp.pack(U_warm, warm_states(self.eval_problem, X, None, U_warm))
+        #: the warm start from a solution as one matrix: w0 = warm_shift @ w
+        self._warm_shift = warm_shift_matrix(self.nlp, self.eval_problem)
 
     def _reset(self) -> None:
         self._U = np.zeros((self.cfg.N, 2))

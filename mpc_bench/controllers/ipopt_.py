@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -82,6 +83,23 @@ def warm_states(problem, X_prev: np.ndarray | None, x0, U_warm) -> np.ndarray:
     X = shift_plan(X_prev)
     X[-1] = problem.A @ X_prev[-1] + problem.B @ U_warm[-1]
     return X
+
+
+def warm_start_of(nlp, problem, w: np.ndarray) -> np.ndarray:
+    """The primal warm start that follows the solution w of ``nlp`` (an IpoptNLP or a
+    StageNLP: its pack/unpack layout): the plan by :func:`shift_plan`, the states, where the
+    NLP has them, by :func:`warm_states`.  Linear in w: :func:`warm_shift_matrix`."""
+    U, X = nlp.unpack(w)
+    U_warm = shift_plan(U)
+    if X is None:
+        return nlp.pack(U_warm)
+    return nlp.pack(U_warm, warm_states(problem, X, None, U_warm))
+
+
+def warm_shift_matrix(nlp, problem) -> np.ndarray:
+    """S with S w = :func:`warm_start_of` (nlp, problem, w): the warm start as one product
+    from the solver's solution buffer into its input buffer."""
+    return linear_map(partial(warm_start_of, nlp, problem), nlp.n_w)
 
 
 class IpoptController(Controller):
@@ -145,20 +163,12 @@ class IpoptController(Controller):
             for name in ("lbx", "ubx", "lbg", "ubg"):
                 getattr(self._call, name)[:] = getattr(nlp, name)
         else:
-            #: the plain NLP's warm start from a solution as matrices (linear_map): primal
-            #: w0 = S w (shift_plan, warm_states in IpoptNLP's layout), duals by the NLP's
-            #: shifts; one product each from the solution buffers into the input buffers
-            self._warm_shift = linear_map(self._warm_start_of, nlp.n_w)
+            #: the plain NLP's warm start from a solution as matrices: primal w0 = S w
+            #: (warm_shift_matrix), duals by the NLP's shifts (linear_map); one product each
+            #: from the solution buffers into the input buffers
+            self._warm_shift = warm_shift_matrix(nlp, self.eval_problem)
             self._lam_x_shift = linear_map(nlp.shift_lam_x, nlp.n_w)
             self._lam_g_shift = linear_map(nlp.shift_lam_g, nlp.n_g) if nlp.n_g else None
-
-    def _warm_start_of(self, w: np.ndarray) -> np.ndarray:
-        """The primal warm start (IpoptNLP's layout) that follows the solution w."""
-        U, X = self.nlp.unpack(w)
-        U_warm = shift_plan(U)
-        if X is None:
-            return self.nlp.pack(U_warm)
-        return self.nlp.pack(U_warm, warm_states(self.eval_problem, X, None, U_warm))
 
     def _reset(self) -> None:
         N = self.cfg.N
