@@ -185,10 +185,12 @@ class IpoptNLP:
     N: int
     n_w: int
     n_g: int
-    #: which derivatives the solver evaluates: "closed" or "ad" (:data:`DERIVATIVES`)
-    derivatives: str = field(default="ad", kw_only=True)
     #: the ClosedFormNLP the solver was built from, kept alive with it (CasADi holds a pointer)
     oracle: ClosedFormNLP | None = field(default=None, kw_only=True, repr=False)
+
+    @property
+    def derivatives(self) -> str:
+        return derivatives_of(self.oracle)
 
     def pack(self, U: np.ndarray, X: np.ndarray | None = None) -> np.ndarray:
         """w from U (N, 2) and, in multiple shooting, the states x_1..x_N (N, 4)."""
@@ -288,8 +290,14 @@ class NLPTerms:
 _JIT_KEYS = ("jit", "compiler", "jit_cleanup", "jit_options")
 
 
+def derivatives_of(oracle: ClosedFormNLP | None) -> str:
+    """Which derivatives (:data:`DERIVATIVES`) a solver built from ``oracle`` evaluates: the
+    closed forms with a ClosedFormNLP, CasADi's AD without one (the problem dict)."""
+    return "ad" if oracle is None else "closed"
+
+
 def nlpsol_of(name: str, plugin: str, terms: NLPTerms, derivatives: str, opts: dict[str, Any]):
-    """(solver, derivatives used, the ClosedFormNLP to keep alive with it or None).
+    """(solver, the ClosedFormNLP to keep alive with it or None).
 
     With a ClosedFormNLP, jit options (:func:`jit_options`) compile each derived function on
     its own (``common_options``): ``nlpsol``'s own jit writes C for its NLP Function as well,
@@ -300,9 +308,7 @@ def nlpsol_of(name: str, plugin: str, terms: NLPTerms, derivatives: str, opts: d
         opts = {k: v for k, v in opts.items() if k not in jit}
         opts["common_options"] = {**opts.get("common_options", {}), **jit}
     solver = ca.nlpsol(name, plugin, problem, opts)
-    if isinstance(problem, ClosedFormNLP):
-        return solver, "closed", problem
-    return solver, "ad", None
+    return solver, problem if isinstance(problem, ClosedFormNLP) else None
 
 
 def build_ipopt_nlp(
@@ -323,11 +329,10 @@ def build_ipopt_nlp(
     ``warm_start`` sets ``warm_start_init_point`` so IPOPT takes the given duals (lam_x0, lam_g0)
     as well as the primal start.  The Hessian is exact (the smoothed potential is C²).
     ``options`` are extra ``nlpsol`` options merged last (e.g. ``{"ipopt.max_iter": 2}``).
-    ``derivatives`` (:data:`DERIVATIVES`): in multiple shooting, ``closed`` gives IPOPT the
-    closed-form gradient and Hessian (:mod:`mpc_bench.nlp_derivatives`); single shooting
-    always takes CasADi's AD.
+    ``derivatives`` (:data:`DERIVATIVES`, checked by :meth:`NLPTerms.problem`): in multiple
+    shooting, ``closed`` gives IPOPT the closed forms of :mod:`mpc_bench.nlp_derivatives`
+    where they are shorter (the Lagrangian's Hessian); single shooting always takes CasADi's AD.
     """
-    check_derivatives(derivatives)
     if shooting not in SHOOTINGS:
         raise ConfigError(f"shooting = {shooting!r} is unknown; use single or multiple")
     N = cfg.N
@@ -349,9 +354,9 @@ def build_ipopt_nlp(
         )
         terms = NLPTerms(ca.vertcat(Uw, Xw), p, J, ca.vertcat(*defects), closed)
     opts = ipopt_options(tol, max_iter, warm_start, options)
-    solver, used, oracle = nlpsol_of(f"ipopt_{shooting}", "ipopt", terms, derivatives, opts)
+    solver, oracle = nlpsol_of(f"ipopt_{shooting}", "ipopt", terms, derivatives, opts)
     n_w, n_g = int(terms.x.numel()), int(terms.g.numel())
-    return IpoptNLP(solver, shooting, N, n_w, n_g, derivatives=used, oracle=oracle)
+    return IpoptNLP(solver, shooting, N, n_w, n_g, oracle=oracle)
 
 
 # ----------------------------------------------------------------------------- the constrained NLP
@@ -553,10 +558,12 @@ class StageNLP:
     N: int
     n_w: int
     n_g: int
-    #: which derivatives the solver evaluates: "closed" or "ad" (:data:`DERIVATIVES`)
-    derivatives: str = field(default="ad", kw_only=True)
     #: the ClosedFormNLP the solver was built from, kept alive with it (CasADi holds a pointer)
     oracle: ClosedFormNLP | None = field(default=None, kw_only=True, repr=False)
+
+    @property
+    def derivatives(self) -> str:
+        return derivatives_of(self.oracle)
 
     def pack(self, U: np.ndarray, X: np.ndarray) -> np.ndarray:
         """w from U (N, 2) and the states x_1..x_N (N, 4)."""
@@ -623,9 +630,9 @@ def build_fatrop_nlp(
         "fatrop": fatrop_opts,
         **extra,
     }
-    solver, used, oracle = nlpsol_of("fatrop_stage", "fatrop", terms, derivatives, opts)
+    solver, oracle = nlpsol_of("fatrop_stage", "fatrop", terms, derivatives, opts)
     n_w, n_g = int(terms.x.numel()), int(terms.g.numel())
-    return StageNLP(solver, cfg.N, n_w, n_g, derivatives=used, oracle=oracle)
+    return StageNLP(solver, cfg.N, n_w, n_g, oracle=oracle)
 
 
 @dataclass
