@@ -74,8 +74,8 @@ class Pending:
     status: str
     iterations: int
     solver_time_s: float
-    #: None when the bookkeeping fills the record's info after the clocks stop
-    info: dict[str, Any] | None
+    #: the step's info so far (a success's bookkeeping adds the solver's records)
+    info: dict[str, Any]
     bookkeeping: Callable[[StepResult], None] | None = None
 
 

@@ -135,7 +135,7 @@ class FatropController(Controller):
         status = map_fatrop_status(raw)
         if solved and status != "failed" and not np.isfinite(call.x).all():
             status = "failed"
-        info: dict[str, Any] | None = None  # a success's are records: made by _read_stats
+        info: dict[str, Any] = {}  # a success's are records: made by _read_stats
         if solved and status != "failed":
             # StageNLP's layout, as views: the next warm start is read before the next call
             self._U, self._X = self._w_rows[:, :2], self._w_rows[:, 2:]

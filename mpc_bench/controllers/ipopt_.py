@@ -246,7 +246,7 @@ class IpoptController(Controller):
             if not (np.isfinite(w).all() and np.isfinite(lam_x).all() and np.isfinite(lam_g).all()):
                 status, U = "failed", None
         # a success's info is a record, made by _read_stats after the clocks stop
-        info: dict[str, Any] = {} if book is not None and U is not None else self._info(raw)
+        info: dict[str, Any] = self._info(raw) if book is None or U is None else {}
         if U is not None and isinstance(nlp, LimitsNLP):
             assert self.limits is not None
             # IPOPT relaxes its bounds by 1e-8 (bound_relax_factor): the plan is put back in
@@ -269,7 +269,7 @@ class IpoptController(Controller):
             self._X = X
             self._lam_x, self._lam_g = lam_x, lam_g
         self._U = U
-        self._pending = Pending(xdot_d, U, status, iters, t_solver, info or None, book)
+        self._pending = Pending(xdot_d, U, status, iters, t_solver, info, book)
         return None
 
     def _info(self, raw: str) -> dict[str, Any]:
