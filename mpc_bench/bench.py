@@ -18,6 +18,7 @@ from typing import Any
 
 from .errors import ConfigError
 from .executor import Cell, Executor, ProgressSink, run_cells
+from .perturb import member_overrides
 from .records import RunRecord
 from .results import ResultsStore
 from .scenario import Scenario
@@ -36,8 +37,12 @@ class BenchSpec:
     #: the backends (tiers) of the controllers that have one (``backend`` setting: pmp, sqp,
     #: sqp-rti): each gets a cell per tier, labelled ``pmp [c]``; the others run once
     backends: tuple[str, ...] = ("numpy",)
+    #: ensemble size M (docs/ensembles.md): every cell runs as members 0..M-1
+    members: int = 1
 
     def __post_init__(self) -> None:
+        if int(self.members) != self.members or self.members < 1:
+            raise ConfigError(f"--members {self.members} must be an integer >= 1")
         names = [n for n, _ in self.configs]
         if len(set(names)) != len(names):
             raise ConfigError(f"--config names must differ, got {', '.join(names)}")
@@ -207,7 +212,7 @@ def build_matrix(spec: BenchSpec) -> list[Cell]:
     from .sweep import check_cell_count
 
     n = len(spec.scenarios) * len(spec.controllers) * len(spec.configs) * len(spec.backends)
-    check_cell_count(n, "the bench")
+    check_cell_count(n * spec.members, "the bench")
     cells = []
     for source, sc in spec.scenarios:
         for ctrl in spec.controllers:
@@ -215,21 +220,24 @@ def build_matrix(spec: BenchSpec) -> list[Cell]:
                 for cname, ov in spec.configs:
                     tier = {} if backend == "numpy" else {"backend": backend}
                     overrides = {**spec.common, **ov, **tier}
-                    settings = run_settings(sc, overrides)
-                    if not runs_config(ctrl, settings):
+                    if not runs_config(ctrl, run_settings(sc, overrides)):
                         continue
-                    cells.append(
-                        Cell(
-                            sc.name,
-                            source,
-                            ctrl,
-                            tier_config(cname, backend),
-                            overrides,
-                            settings,
-                            n_control_steps(sc, settings),
-                            {**ov, **tier},
+                    for m in range(spec.members):
+                        member = member_overrides(m, spec.members)
+                        settings = run_settings(sc, {**overrides, **member})
+                        cells.append(
+                            Cell(
+                                sc.name,
+                                source,
+                                ctrl,
+                                tier_config(cname, backend),
+                                {**overrides, **member},
+                                settings,
+                                n_control_steps(sc, settings),
+                                {**ov, **tier},
+                                member=m,
+                            )
                         )
-                    )
     return cells
 
 

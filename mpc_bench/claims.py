@@ -79,6 +79,15 @@ SPEED_TOL = 0.25
 WELL_UNDER = 8.0
 #: the PF variants compared: (label, pf_preset)
 PF_VARIANTS = (("pf", "cob3-ini"), ("pf-paper", "paper"))
+#: the runs whose claims are judged on the step scenarios: (label, controller, overrides): the
+#: paper's own solver (fixed step), the same solver with the best step-width rule, and the
+#: exact optimum of the same cost (``sqp`` iterated to convergence): do the paper's claims hold
+#: for its solver, and for the optimum of its cost?
+SUBJECTS: list[tuple[str, str, dict[str, Any]]] = [
+    ("pmp", "pmp", {}),
+    ("pmp-gbb", "pmp", {"step": "gbb"}),
+    ("sqp", "sqp", {}),
+]
 
 COLUMNS = (
     ("scenario", "scenario"),
@@ -133,16 +142,18 @@ def _lower_steering(sc: str, claim: str, a: RunMetrics, b: RunMetrics) -> dict[s
     }
 
 
-def verdicts(metrics: Mapping[tuple[str, str], RunMetrics], pf: str = "pf"):
-    """Per scenario, the verdict of each claim for `pmp` against controller label ``pf``.
+def verdicts(metrics: Mapping[tuple[str, str], RunMetrics], pf: str = "pf", subject: str = "pmp"):
+    """Per scenario, the verdict of each claim for the run labelled ``subject`` (the paper's
+    ``pmp``, or one of :data:`SUBJECTS`) against controller label ``pf``.
 
     ``metrics`` maps (scenario, controller label) to a run's metrics.  Returns a list of dicts
-    with the scenario, the claim, ``holds`` (True/False/None when undecidable) and the numbers
-    it rests on.
+    with the scenario, the claim (prefixed by the subject unless it is ``pmp``), ``holds``
+    (True/False/None when undecidable) and the numbers it rests on.
     """
     out = []
+    who = "" if subject == "pmp" else f"{subject}: "
     for sc in sorted({s for s, _ in metrics}):
-        a, b = metrics.get((sc, "pmp")), metrics.get((sc, pf))
+        a, b = metrics.get((sc, subject)), metrics.get((sc, pf))
         if a is None or b is None:
             continue
         ta, tb, na, nb = _common_reach(a, b)
@@ -158,7 +169,7 @@ def verdicts(metrics: Mapping[tuple[str, str], RunMetrics], pf: str = "pf"):
         out.append(
             {
                 "scenario": sc,
-                "claim": "as fast",
+                "claim": who + "as fast",
                 "holds": fast,
                 "evidence": f"{common}; reached {na} vs {nb}",
             }
@@ -167,18 +178,18 @@ def verdicts(metrics: Mapping[tuple[str, str], RunMetrics], pf: str = "pf"):
         out.append(
             {
                 "scenario": sc,
-                "claim": "smoother",
+                "claim": who + "smoother",
                 "holds": bool(oa < ob and a.du_rms < b.du_rms),
                 "evidence": f"oscillations {oa} vs {ob}; RMS du {a.du_rms:.2f} vs {b.du_rms:.2f}",
             }
         )
         pa = a.steer_rate_peak_cmd
-        out.append(_lower_steering(sc, "lower steering rates", a, b))
+        out.append(_lower_steering(sc, who + "lower steering rates", a, b))
         if sc == "fig5_singular_passes":
             out.append(
                 {
                     "scenario": sc,
-                    "claim": "pmp well under 10 rad/s",
+                    "claim": f"{subject} well under 10 rad/s",
                     "holds": bool(pa < WELL_UNDER),
                     "evidence": f"peak commanded {pa:.2f} rad/s (threshold {WELL_UNDER:g})",
                 }
@@ -204,26 +215,22 @@ def markdown(
         )
     ]
     for pf, vs in verdict_sets.items():
-        body = [
-            [
-                v["scenario"],
-                v["claim"],
-                {True: "yes", False: "**no**", None: "undecided"}[v["holds"]],
-                v["evidence"],
-            ]
-            for v in vs
-        ]
+        body = [[v["scenario"], v["claim"], holds_text(v), v["evidence"]] for v in vs]
         parts.append(
             tables.markdown(
-                ["scenario", "claim", "holds", "evidence"], body, f"Verdicts: pmp against {pf}"
+                ["scenario", "claim", "holds", "evidence"], body, f"Verdicts: against {pf}"
             )
         )
     return "\n".join(parts)
 
 
-def claims_cells(scenarios: Iterable[tuple[str | Scenario, Scenario]]) -> list[Cell]:
-    """The closed loops of the comparison: pmp and both PF presets on each step scenario,
-    the :data:`TRACKING_VARIANTS` on each tracking scenario."""
+def claims_cells(
+    scenarios: Iterable[tuple[str | Scenario, Scenario]], members: int = 1
+) -> list[Cell]:
+    """The closed loops of the comparison: the :data:`SUBJECTS` and both PF presets on each
+    step scenario, the :data:`TRACKING_VARIANTS` on each tracking scenario; each as
+    ``members`` ensemble members (docs/ensembles.md)."""
+    from .perturb import member_overrides
     from .run import n_control_steps, run_settings
 
     cells = []
@@ -232,56 +239,122 @@ def claims_cells(scenarios: Iterable[tuple[str | Scenario, Scenario]]) -> list[C
         if is_tracking_scenario(sc):  # a moving set point: the tracking comparison
             runs = list(TRACKING_VARIANTS)
         else:
-            runs = [("pmp", "pmp", {})]
+            runs = list(SUBJECTS)
             runs += [(lab, "pf", {"pf_preset": p}) for lab, p in PF_VARIANTS]
         for label, ctrl, over in runs:
-            settings = run_settings(sc, over)
             config = "default" if label == ctrl else label
-            cells.append(
-                Cell(sc.name, source, ctrl, config, over, settings, n_control_steps(sc, settings))
-            )
+            for m in range(members):
+                ov = {**over, **member_overrides(m, members)}
+                settings = run_settings(sc, ov)
+                steps = n_control_steps(sc, settings)
+                cells.append(Cell(sc.name, source, ctrl, config, ov, settings, steps, member=m))
     return cells
+
+
+#: metrics of one member: (scenario, controller label) -> the run's metrics
+MemberMetrics = dict[tuple[str, str], RunMetrics]
 
 
 def run_claims(
     scenarios: Iterable[tuple[str | Scenario, Scenario]],
     executor: Executor,
     progress: ProgressSink | None = None,
-) -> tuple[list[dict], dict, bool]:
-    """Closed loops of pmp and both PF presets on each scenario, through the executor
-    → (rows, metrics by (scenario, label), interrupted).  A failed cell is left out."""
+    members: int = 1,
+) -> tuple[list[dict], list[MemberMetrics], bool]:
+    """Closed loops of the comparison on each scenario, through the executor, as ``members``
+    ensemble members → (rows of member 0, metrics of each member, member 0 first,
+    interrupted).  A failed cell is left out."""
     scenarios = list(scenarios)
     tracking = {sc.name for _, sc in scenarios if is_tracking_scenario(sc)}
-    cells = claims_cells(scenarios)
+    cells = claims_cells(scenarios, members)
     interrupted = run_cells(cells, None, executor, progress)
-    metrics: dict[tuple[str, str], RunMetrics] = {}
+    per_member: list[MemberMetrics] = [{} for _ in range(members)]
     rows = []
     for c in cells:
         if c.record is None:
             continue
         lab = c.controller if c.config == "default" else c.config
-        metrics[(c.scenario, lab)] = c.record.metrics
-        make = tracking_row if c.scenario in tracking else claims_row
-        rows.append(make(c.scenario, lab, c.record.metrics))
-    return rows, metrics, interrupted
+        per_member[c.member][(c.scenario, lab)] = c.record.metrics
+        if c.member == 0:
+            make = tracking_row if c.scenario in tracking else claims_row
+            rows.append(make(c.scenario, lab, c.record.metrics))
+    return rows, per_member, interrupted
 
 
-def claims_text(rows: list[dict], metrics: Mapping[tuple[str, str], RunMetrics]) -> str:
-    """Both comparisons as Markdown: the step claims (pmp against each PF preset) and, when
-    tracking scenarios ran, the tracking claims."""
+def step_verdicts(metrics: Mapping[tuple[str, str], RunMetrics]) -> dict[str, list[dict]]:
+    """The step claims of every subject present against each PF preset: PF label -> verdicts."""
+    subjects = [lab for lab, _, _ in SUBJECTS if any(k[1] == lab for k in metrics)]
+    return {
+        pf: [v for subject in subjects for v in verdicts(metrics, pf, subject)]
+        for pf, _ in PF_VARIANTS
+    }
+
+
+def over_members(per_member: list[list[dict]]) -> list[dict]:
+    """One verdict per claim from its verdict in each member (member 0 first): ``holds`` in
+    k of M members → ``word`` (:func:`mpc_bench.ensemble.verdict`), ``k``, ``n``; the evidence
+    is member 0's.  An undecidable claim in a member counts as not holding there."""
+    from .ensemble import verdict
+
+    counts: dict[tuple[str, str], list[int]] = {}
+    for vs in per_member:
+        for v in vs:
+            kn = counts.setdefault((v["scenario"], v["claim"]), [0, 0])
+            kn[0] += v["holds"] is True
+            kn[1] += 1
+    out = []
+    for v in per_member[0]:
+        k, n = counts[(v["scenario"], v["claim"])]
+        word = verdict(k, n)
+        holds = True if word == "yes" else False if word == "no" else None
+        out.append({**v, "holds": holds, "word": word, "k": k, "n": n})
+    return out
+
+
+def holds_text(v: Mapping[str, Any]) -> str:
+    """The holds column: yes / **no** / undecided, or an ensemble's word with k/M."""
+    if "word" in v:
+        word = "**no**" if v["word"] == "no" else v["word"]
+        return word if word.startswith("mixed") else f"{word} ({v['k']}/{v['n']})"
+    return {True: "yes", False: "**no**", None: "undecided"}[v["holds"]]
+
+
+def claims_text(rows: list[dict], per_member: list[MemberMetrics]) -> str:
+    """Both comparisons as Markdown: the step claims (each subject against each PF preset)
+    and, when tracking scenarios ran, the tracking claims; with several members, verdicts
+    over the ensemble (k of M members, module docstring of ensemble)."""
     track_rows = [r for r in rows if "rms_angle" in r]
     step_rows = [r for r in rows if "rms_angle" not in r]
     tracked = {r["scenario"] for r in track_rows}
+    ensemble = len(per_member) > 1
     parts = []
     if step_rows:
-        step = {k: v for k, v in metrics.items() if k[0] not in tracked}
-        parts.append(markdown(step_rows, {lab: verdicts(step, lab) for lab, _ in PF_VARIANTS}))
+        sets = [
+            step_verdicts({k: v for k, v in m.items() if k[0] not in tracked}) for m in per_member
+        ]
+        joined = {
+            pf: over_members([s[pf] for s in sets]) if ensemble else sets[0][pf]
+            for pf, _ in PF_VARIANTS
+        }
+        parts.append(markdown(step_rows, joined))
     if track_rows:
-        track = {k: v for k, v in metrics.items() if k[0] in tracked}
         # the verdicts of every pmp run of the comparison (the paper's step, then the rules)
         pmps = [lab for lab, ctrl, _ in TRACKING_VARIANTS if ctrl == "pmp"]
-        verdicts_ = [v for lab in pmps for v in tracking_verdicts(track, lab)]
-        parts.append(tracking_markdown(track_rows, verdicts_))
+        lists = [
+            [
+                v
+                for lab in pmps
+                for v in tracking_verdicts({k: x for k, x in m.items() if k[0] in tracked}, lab)
+            ]
+            for m in per_member
+        ]
+        parts.append(tracking_markdown(track_rows, over_members(lists) if ensemble else lists[0]))
+    if ensemble:
+        parts.append(
+            f"Verdicts over {len(per_member)} members: yes when the 95 % Wilson interval of "
+            "k/M starts at 0.8 or above, no when it ends at 0.2 or below, mixed otherwise; "
+            "the evidence is member 0's.\n"
+        )
     return "\n".join(parts)
 
 
@@ -369,11 +442,7 @@ def tracking_markdown(
     rows = list(rows)
     if not rows:
         return ""
-    body = [
-        [v["scenario"], v["claim"], {True: "yes", False: "**no**", None: "undecided"}[v["holds"]],
-         v["evidence"]]
-        for v in verdicts_
-    ]  # fmt: skip
+    body = [[v["scenario"], v["claim"], holds_text(v), v["evidence"]] for v in verdicts_]
     return "\n".join(
         [
             tables.markdown(

@@ -67,12 +67,16 @@ class Cell:
     error: str = ""
     elapsed_s: float = math.nan
     record: RunRecord | None = field(default=None, repr=False)
+    #: ensemble member (docs/ensembles.md): 0 the unperturbed run, whose folder keeps the
+    #: plain name; member m >= 1 runs in ``<name>__m<m>`` with ``member = m`` in its settings
+    member: int = 0
 
     @property
     def name(self) -> str:
         from .run import cell_name
 
-        return cell_name(self.scenario, self.controller, self.config)
+        base = cell_name(self.scenario, self.controller, self.config)
+        return base if self.member == 0 else f"{base}__m{self.member:03d}"
 
     def task(self) -> CellTask:
         return CellTask(self.name, self.source, self.controller, self.config, self.overrides)
@@ -300,7 +304,17 @@ class LocalExecutor:
                 # submit no more than `jobs` cells at a time so that "running" is what runs
                 while queue and len(futures) < self.jobs:
                     t = queue.pop(0)
-                    futures[pool[0].submit(execute, t)] = t
+                    try:
+                        futures[pool[0].submit(execute, t)] = t
+                    except BrokenProcessPool:
+                        # a worker died between the last wait and this submit: the cell
+                        # never started, so it goes back to the queue, and the running
+                        # ones are handled as below when their futures fail
+                        queue.insert(0, t)
+                        if not futures:  # nothing left to tell of the death: start anew
+                            replace()
+                            continue
+                        break
                 progress.update(n_done, len(futures), len(queue))
                 finished, _ = wait(futures, return_when=FIRST_COMPLETED)
                 broken = False

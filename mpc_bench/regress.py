@@ -203,6 +203,13 @@ class BaselineEntry:
     closed_loop_cost: float  #: of the closed loop (deterministic)
     reach_times_s: tuple[float | None, ...]  #: of the closed loop (deterministic) [s]
     success: bool
+    #: a rounding-sensitive entry's (:func:`~mpc_bench.ensemble.fixed_step_sensitive`) band of
+    #: closed-loop cost, (lo, hi) over :data:`BAND_MEMBERS` members under ``perturb=initial``
+    #: (empty: the entry is well posed and its figures are compared within RTOL/ATOL)
+    cost_band: tuple[float, ...] = ()
+    #: the same entry's reach times, (lo, hi) per judged set point flattened; null: some
+    #: member never reached it
+    reach_band_s: tuple[float | None, ...] = ()
 
 
 @contextmanager
@@ -499,10 +506,16 @@ def compare_entry(
 
 
 def figure_problems(now: BaselineEntry, base: BaselineEntry) -> list[str]:
-    """How the deterministic figures of ``now`` differ from ``base``'s (empty: they agree)."""
+    """How the deterministic figures of ``now`` differ from ``base``'s (empty: they agree).
+
+    A rounding-sensitive entry (one whose baseline holds a band) is judged by its band: its
+    closed-loop cost and reach times are one sample of a distribution that another CPU's BLAS
+    kernels draw differently (docs/ensembles.md)."""
     problems = []
     if now.iterations != base.iterations:
         problems.append(f"iterations {now.iterations} != {base.iterations}")
+    if base.cost_band:
+        return problems + band_problems(now, base)
     if not _close(now.closed_loop_cost, base.closed_loop_cost):
         problems.append(
             f"closed_loop_cost {now.closed_loop_cost:.12g} != {base.closed_loop_cost:.12g}"
@@ -511,6 +524,84 @@ def figure_problems(now: BaselineEntry, base: BaselineEntry) -> list[str]:
     if len(a) != len(b) or not all(_close(x, y) for x, y in zip(a, b, strict=False)):
         problems.append(f"reach_times_s {_fmt_reach(a)} != {_fmt_reach(b)}")
     return problems
+
+
+#: members of a rounding-sensitive entry's band (``--update``), member 0 the plain run
+BAND_MEMBERS = 8
+#: the band's cost limits are widened by this factor each way: eight members sample a
+#: heavy-tailed distribution (fig4's fixed-step cost ranged 1.9e5-5.6e5 over four BLAS
+#: kernels), and a broken controller moves it by orders of magnitude, not by a factor of 2
+BAND_COST_FACTOR = 2.0
+#: the band's reach-time limits are widened by this each way [s]
+BAND_REACH_S = 0.25
+
+
+def band_problems(now: BaselineEntry, base: BaselineEntry) -> list[str]:
+    """Figures of ``now`` outside the band of ``base`` (module docstring of ensemble)."""
+    problems = []
+    lo, hi = base.cost_band
+    c = now.closed_loop_cost
+    if not (math.isfinite(c) and lo / BAND_COST_FACTOR <= c <= hi * BAND_COST_FACTOR):
+        problems.append(
+            f"closed_loop_cost {c:.6g} outside the ensemble band [{lo:.6g}, {hi:.6g}] "
+            f"widened {BAND_COST_FACTOR:g}x"
+        )
+    band = base.reach_band_s
+    pairs = [(band[2 * i], band[2 * i + 1]) for i in range(len(band) // 2)]
+    if len(pairs) != len(now.reach_times_s):
+        return problems + [
+            f"reach_times_s has {len(now.reach_times_s)} set points, band {len(pairs)}"
+        ]
+    for i, (t, (r_lo, r_hi)) in enumerate(zip(now.reach_times_s, pairs, strict=True)):
+        if r_hi is None:  # some member never reached it: anything is inside
+            continue
+        if t is None or r_lo is None or not (r_lo - BAND_REACH_S <= t <= r_hi + BAND_REACH_S):
+            shown = "-" if t is None else f"{t:.3f}"
+            problems.append(
+                f"reach time {i + 1} {shown} s outside the ensemble band "
+                f"[{r_lo}, {r_hi}] s widened {BAND_REACH_S:g} s"
+            )
+    return problems
+
+
+def figure_band(name: str, members: int = BAND_MEMBERS) -> dict[str, tuple]:
+    """``cost_band`` and ``reach_band_s`` of entry ``name``: its workload's closed loop in
+    ``members`` members under ``perturb=initial`` (member 0 the plain run)."""
+    from .run import run_cell
+    from .scenario import load_scenario
+
+    sc = load_scenario(WORKLOAD_SCENARIO)
+    controller, backend = split_entry(name)
+    costs, reach = [], []
+    for m in range(members):
+        over = {"gap_every": 0, **backend, "member": m, "members": members, "perturb": "initial"}
+        met = run_cell(sc, controller, over).metrics
+        costs.append(float(met.closed_loop_cost))
+        reach.append(met.reach_times_s)
+    flat: list[float | None] = []
+    for per in zip(*reach, strict=True):
+        reached = [t for t in per if t is not None]
+        if len(reached) < len(per):
+            flat += [min(reached) if reached else None, None]
+        else:
+            flat += [min(reached), max(reached)]
+    return {"cost_band": (min(costs), max(costs)), "reach_band_s": tuple(flat)}
+
+
+def _with_bands(now: dict[str, BaselineEntry]) -> dict[str, BaselineEntry]:
+    """The rounding-sensitive entries of ``now`` with their bands measured (``--update``)."""
+    import dataclasses
+
+    from .ensemble import fixed_step_sensitive
+    from .settings import resolve
+
+    out = {}
+    for n, e in now.items():
+        controller, backend = split_entry(n)
+        if fixed_step_sensitive(controller, resolve(backend)):
+            e = dataclasses.replace(e, **figure_band(n))
+        out[n] = e
+    return out
 
 
 def _fmt_reach(r) -> str:
@@ -832,6 +923,7 @@ def run_gate(
                 old = load_baseline(baseline).controllers
             except MpcBenchError:
                 old = {}
+        now = _with_bands(now)
         io.atomic_write_json(baseline, baseline_data([{**old, **now}], io.environment()))
         return GateResult(now, None, {n: [] for n in now}, elapsed, {})
     assert base is not None

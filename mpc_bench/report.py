@@ -19,6 +19,12 @@ from typing import Any
 import numpy as np
 
 from . import io, tables
+from .ensemble_report import (
+    ENSEMBLE_HEADER,
+    ensemble_csv_rows,
+    ensemble_markdown,
+    ensemble_rows,
+)
 from .executor import Cell
 from .records import RunMetrics, metric_fields
 from .results import ResultsStore, StepData, label, runtime_means
@@ -612,17 +618,27 @@ def write_all(
     """results.csv, steps.csv, figures and report.md of a bench (report last); with a
     ``qp_compare`` result (:func:`mpc_bench.bench.qp_comparison`) also ``qp_compare.csv`` and
     its section in the report."""
-    step_data = store.step_data(cells)
-    paths = [store.write_results_csv(cells), store.write_steps_csv(cells, step_data)]
-    figures = write_figures(store.out, cells, step_data)
+    # results.csv holds every member; the per-step tables, the figures and the report's
+    # tables member 0 (the unperturbed run), and the ensemble section the distributions
+    paths = [store.write_results_csv(cells)]
+    base = [c for c in cells if c.member == 0]
+    step_data = store.step_data(base)
+    paths.append(store.write_steps_csv(base, step_data))
+    figures = write_figures(store.out, base, step_data)
     md = report_markdown(
-        cells,
+        base,
         step_data,
         elapsed_s=elapsed_s,
         interrupted=interrupted,
         figures=figures,
         executor=executor,
     )
+    ens = ensemble_rows(cells)
+    if ens:
+        paths.append(
+            io.atomic_write_csv(store.out / "ensemble.csv", ENSEMBLE_HEADER, ensemble_csv_rows(ens))
+        )
+        md = md.rstrip("\n") + "\n\n" + ensemble_markdown(ens)
     if qp_compare is not None:
         from .qp_compare import write_tables
 

@@ -4,11 +4,12 @@ A result folder (``results/`` by default, the ``--out`` of bench and tune) holds
 cell under ``runs/`` with ``trace.csv`` (one row per control step) and ``run.json`` (the
 :class:`~mpc_bench.records.RunRecord`); ``run.json`` is written last and marks the cell as
 finished.  Around them this module writes the long table ``results.csv`` (one row per
-scenario × controller × config × metric: columns ``scenario, controller, config, metric,
-value, unit, status, error``; ``value`` always a float, empty for undefined; a failed cell is
-one row ``metric = cell_failed`` with the error), the per-step table ``steps.csv``, and computes
-the runtime summary (shifted geometric means of the step time, failed steps and failed cells
-charged the budget; :mod:`mpc_bench.shgeom`).  The format is described in docs/results.md.
+scenario × controller × config × ensemble member × metric: columns ``scenario, controller,
+config, member, metric, value, unit, status, error``; ``value`` always a float, empty for
+undefined; a failed cell is one row ``metric = cell_failed`` with the error), the per-step
+table ``steps.csv``, and computes the runtime summary (shifted geometric means of the step
+time, failed steps and failed cells charged the budget; :mod:`mpc_bench.shgeom`).  The format
+is described in docs/results.md.
 """
 
 from __future__ import annotations
@@ -33,7 +34,17 @@ RUNS_DIR = "runs"
 RUN_JSON = "run.json"
 TRACE_CSV = "trace.csv"
 FAILED_STATUSES = ("failed", "diverged")
-RESULTS_HEADER = ["scenario", "controller", "config", "metric", "value", "unit", "status", "error"]
+RESULTS_HEADER = [
+    "scenario",
+    "controller",
+    "config",
+    "member",
+    "metric",
+    "value",
+    "unit",
+    "status",
+    "error",
+]
 STEPS_HEADER = [
     "scenario",
     "controller",
@@ -62,6 +73,7 @@ class CellLike(Protocol):
     error: str
     elapsed_s: float
     n_steps: int
+    member: int  #: ensemble member (0: the unperturbed run; docs/ensembles.md)
     settings: dict[str, Any]
     record: RunRecord | None
 
@@ -290,7 +302,7 @@ def results_rows(cells: Iterable[CellLike]) -> list[list[Any]]:
     """Rows of the long table ``results.csv`` (module docstring)."""
     rows = []
     for c in cells:
-        key = [c.scenario, c.controller, c.config]
+        key = [c.scenario, c.controller, c.config, c.member]
         if c.status in ("ok", "resumed") and c.record is not None:
             for m, v, u in c.record.metrics.flat():
                 rows.append([*key, m, _num(v), u, "ok", ""])

@@ -29,6 +29,7 @@ from .metrics import (
     time_metrics,
     time_metrics_streamed,
 )
+from .perturb import PerturbSpec, perturbed_scenario
 from .records import Environment, RunMetrics, RunRecord
 from .results import RUN_JSON, TRACE_CSV
 from .robot import load_undercarriage
@@ -106,8 +107,11 @@ def run_cell(
     temporary file a chunk at a time (:class:`~mpc_bench.sim.StepSpill`), only the running
     reductions and a few per-step arrays are kept, and plans only on the steps the gaps
     need, so that memory does not grow with the length of a run."""
-    sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
-    settings = run_settings(sc, overrides)
+    nominal = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    settings = run_settings(nominal, overrides)
+    # an ensemble member's initial state and switching times (docs/ensembles.md); the
+    # record keeps the nominal scenario, the settings say which draws were made
+    sc = perturbed_scenario(nominal, PerturbSpec.from_settings(settings))
     robot = load_undercarriage(sc.robot)
     ctrl = build_controller(controller, settings, robot)
     gap_every = int(settings["gap_every"])
@@ -146,7 +150,7 @@ def run_cell(
         overrides=io.to_jsonable(dict(overrides or {})),
         problem=io.to_jsonable(ctrl.problem.config_dict()),
         robot=io.to_jsonable(robot.to_dict()),
-        scenario_def=io.to_jsonable(sc.to_dict()),
+        scenario_def=io.to_jsonable(nominal.to_dict()),
         environment=Environment(**io.environment()),
         metrics=metrics,
         status_counts=status_counts,
@@ -154,7 +158,7 @@ def run_cell(
         n_steps=int(trace.n_steps),
         trace_csv=TRACE_CSV,
     )
-    return RunOutcome(sc, controller, settings, trace, metrics, gaps, record)
+    return RunOutcome(nominal, controller, settings, trace, metrics, gaps, record)
 
 
 def cell_name(scenario: str, controller: str, config_name: str = "default") -> str:

@@ -17,6 +17,7 @@ from .casadi_model import DERIVATIVES
 from .constraints import CONSTRAINTS, SLACK_WEIGHT, U_MAX
 from .controllers.pmp_limits import AL_PENALTY, AL_PENALTY_MAX
 from .errors import ConfigError
+from .perturb import parse_models
 from .problem import ProblemConfig
 
 
@@ -264,6 +265,82 @@ _OTHER = [
     Setting(
         "seed", 0, "-", "random seed (generated set points, noise)", int, minimum=0, scope="sim"
     ),
+    # --- ensembles (docs/ensembles.md): member m >= 1 is the run under seeded perturbations
+    Setting(
+        "member",
+        0,
+        "-",
+        "ensemble member (0: the unperturbed run); its draws come from (seed, member, model)",
+        int,
+        minimum=0,
+        scope="sim",
+    ),
+    Setting(
+        "members", 1, "-", "ensemble size M the member belongs to", int, minimum=1, scope="sim"
+    ),
+    Setting(
+        "perturb",
+        "initial",
+        "-",
+        "perturbation models of members >= 1: none | all | models joined by '+' from "
+        "initial, noise, delay, timing, model",
+        str,
+        scope="sim",
+    ),
+    Setting(
+        "eps_initial",
+        1e-9,
+        "rad",
+        "perturb initial: sigma of the draw on the initial rho, phi, theta",
+        float,
+        minimum=0.0,
+        scope="sim",
+    ),
+    Setting(
+        "noise_icm",
+        2e-3,
+        "rad",
+        "perturb noise: sigma of the noise on the measured phi, theta",
+        float,
+        minimum=0.0,
+        scope="sim",
+    ),
+    Setting(
+        "noise_beta",
+        1e-3,
+        "rad",
+        "perturb noise: sigma of the noise on the steering angles the servos feed back",
+        float,
+        minimum=0.0,
+        scope="sim",
+    ),
+    Setting(
+        "delay_jitter",
+        0.002,
+        "s",
+        "perturb delay: half-width of the uniform jitter of the measurement delay",
+        float,
+        minimum=0.0,
+        scope="sim",
+    ),
+    Setting(
+        "timing_jitter",
+        0.02,
+        "s",
+        "perturb timing: sigma of the set-point switching times",
+        float,
+        minimum=0.0,
+        scope="sim",
+    ),
+    Setting(
+        "model_mismatch",
+        0.02,
+        "-",
+        "perturb model: relative half-width of the plant's wheel radius, offset and axis positions",
+        float,
+        minimum=0.0,
+        scope="sim",
+    ),
     # --- metrics (docs/metrics.md)
     Setting(
         "budget_ms",
@@ -372,6 +449,12 @@ def check_together(settings: dict[str, Any]) -> None:
     period; the simulator rounds ``dt / plant_dt`` to whole steps), and a ``delay > 0`` must
     amount to at least one plant step: a delay that rounds to zero plant steps is an error, not a
     silent zero."""
+    parse_models(settings.get("perturb", "none"))  # an unknown model: ConfigError
+    member, members = int(settings.get("member", 0)), int(settings.get("members", 1))
+    if member >= members:
+        raise ConfigError(
+            f"setting member = {member} must be < members = {members} (members 0..M-1)"
+        )
     dt, plant_dt, delay = float(settings["dt"]), float(settings["plant_dt"]), settings["delay"]
     if plant_dt > dt:
         raise ConfigError(

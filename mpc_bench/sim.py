@@ -41,6 +41,7 @@ import numpy as np
 
 from .constraints import Limits, LimitsConfig
 from .metrics import PlantStats, StepStats
+from .perturb import Perturbation, PerturbSpec
 from .problem import POLE_BAND, RHO_HOLD
 from .robot import twist_to_spherical, wrap_angle
 from .scenario import setpoint_index
@@ -298,6 +299,11 @@ class ClosedLoop:
         self.dtp = self.T / self.n_sub
         self.n_delay = round(float(settings["delay"]) / self.dtp)
         self.n_steps = max(1, round(scenario.duration / self.T))
+        # an ensemble member's draws (docs/ensembles.md); the scenario's own (initial state,
+        # switching times) are applied by the caller, whose metrics judge the same scenario
+        self.perturbation = Perturbation(
+            PerturbSpec.from_settings(settings), self.dtp, self.n_delay
+        )
 
     def run(
         self,
@@ -326,6 +332,8 @@ class ClosedLoop:
         identical metrics and files.
         """
         rb, sc, T, dtp, n_sub = self.robot, self.scenario, self.T, self.dtp, self.n_sub
+        pert = self.perturbation
+        plant = pert.plant_robot(rb)  # the nominal robot unless the member has a mismatch
         M, S = rb.M, self.n_steps
         P = S * n_sub
         k_rho, c_rho, mass_rho = (
@@ -354,7 +362,7 @@ class ClosedLoop:
         own = np.array([phi0, theta0, 0.0, 0.0])  # controller's own ICM state
         # measurements of the last n_delay + n_sub plant samples (a ring: plant index j at
         # j % R), enough for the delayed measurement without keeping the whole run
-        R = self.n_delay + n_sub + 1
+        R = pert.max_delay_steps + n_sub + 1
         meas_ring = np.empty((R, 3))
         meas_ring[0] = (rho0, phi0, theta0)
         ring_off = np.arange(n_sub)
@@ -392,8 +400,11 @@ class ClosedLoop:
             t = k * T
             sp_idx, sp = _active_setpoint(sc, t)
             target = (float(sp.phi), float(sp.theta))
-            j_meas = max(0, k * n_sub - self.n_delay)
+            j_meas = max(0, k * n_sub - pert.delay_steps())
             m_rho, m_phi, m_theta = meas_ring[j_meas % R]
+            if not pert.none:
+                n_phi, n_theta = pert.icm_noise()
+                m_phi, m_theta = m_phi + n_phi, m_theta + n_theta
             x0 = own.copy()
             if m_rho >= RHO_HOLD:
                 x0[1] = m_theta
@@ -437,8 +448,11 @@ class ClosedLoop:
 
             # --- wheel modules at the plant rate
             j0 = k * n_sub
+            beta_noise = None if pert.none else pert.beta_noise((n_sub, M))
             for i in range(n_sub):
-                want = bd_sp[i] + STEER_GAIN * (b_sp[i] - beta)
+                # the servo feeds back the measured steering angle (noisy in a member)
+                beta_fb = beta if beta_noise is None else beta + beta_noise[i]
+                want = bd_sp[i] + STEER_GAIN * (b_sp[i] - beta_fb)
                 want = np.clip(want, -steer_max, steer_max)
                 lim_s = np.abs(want - beta_dot) > steer_acc * dtp
                 beta_dot = beta_dot + np.clip(want - beta_dot, -steer_acc * dtp, steer_acc * dtp)
@@ -455,7 +469,8 @@ class ClosedLoop:
                 )
 
             # --- forward kinematics of the period (vectorised) -> measurements
-            vx, vy, om, resid = rb.forward_kinematics(beta_p, motor_p, beta_dot_p)
+            # the plant's geometry (a member's mismatch) decides the twist the wheels make
+            vx, vy, om, resid = plant.forward_kinematics(beta_p, motor_p, beta_dot_p)
             a_rho, a_phi, a_theta = twist_to_spherical(vx, vy, om, rb.d_max)
             actual_p[:, 0], actual_p[:, 1], actual_p[:, 2] = a_rho, a_phi, a_theta
             meas_ring[(j0 + 1 + ring_off) % R] = actual_p

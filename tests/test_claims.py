@@ -134,7 +134,7 @@ def test_tracking_verdicts_from_the_numbers():
 
 
 def test_claims_cells_pick_the_comparison_by_scenario_kind():
-    from mpc_bench.claims import TRACKING_VARIANTS, claims_cells, is_tracking_scenario
+    from mpc_bench.claims import SUBJECTS, TRACKING_VARIANTS, claims_cells, is_tracking_scenario
     from mpc_bench.scenario import load_scenario
 
     walk, fig4 = load_scenario("track_person_walk"), load_scenario("fig4_four_targets")
@@ -144,4 +144,4 @@ def test_claims_cells_pick_the_comparison_by_scenario_kind():
     for c in cells:
         by.setdefault(c.scenario, []).append(c.controller)
     assert by["track_person_walk"] == [ctrl for _, ctrl, _ in TRACKING_VARIANTS]
-    assert by["fig4_four_targets"] == ["pmp", "pf", "pf"]
+    assert by["fig4_four_targets"] == [ctrl for _, ctrl, _ in SUBJECTS] + ["pf", "pf"]

@@ -56,12 +56,23 @@ LOWER_LAYERS: list[tuple[str, ...]] = [
 #: UPPER LAYERS — lowest first, all above LOWER_LAYERS.
 UPPER_LAYERS: list[tuple[str, ...]] = [
     # the loop and the records of a run
-    ("settings", "shgeom", "reductions", "scenario", "records", "tables", "figures"),
+    (
+        "settings",
+        "perturb",
+        "ensemble",
+        "shgeom",
+        "reductions",
+        "scenario",
+        "records",
+        "tables",
+        "figures",
+    ),
     ("results", "metrics"),  # the results store; the metrics of a trace (and their reductions)
     ("sim",),  # the closed loop, reducing its plant samples as it goes (metrics.PlantStats)
     ("run",),  # one cell
     ("executor",),  # cells in processes or on Dask
     ("claims", "sweep", "compare", "regress", "microbench", "profiles", "qp_compare"),  # jobs
+    ("ensemble_report",),  # the ensembles' distributions
     ("report", "plots", "tune_plots"),  # Markdown, figures
     ("bench", "tune"),  # the jobs that end in a report
     (

@@ -87,13 +87,53 @@ def test_slowdown_fails_the_gate(baseline, monkeypatch, capsys):
 
 
 @pytest.mark.slow
-def test_changed_deterministic_figure_fails(baseline, tmp_path, capsys):
+def test_rounding_sensitive_entry_is_judged_by_its_band(baseline, tmp_path, capsys):
+    """Fixed-step pmp amplifies rounding: its baseline holds an ensemble band, and a run is
+    judged by the band (another CPU's sample passes), not to 1e-6 relative."""
     data = json.loads(baseline.read_text())
-    data["controllers"]["pmp"]["closed_loop_cost"] *= 1 + 1e-4
-    edited = tmp_path / "edited.json"
-    edited.write_text(json.dumps(data))
-    assert gate("--baseline", str(edited), "--controllers", "pmp") == 1
-    assert "closed_loop_cost" in capsys.readouterr().out
+    e = data["controllers"]["pmp"]
+    lo, hi = e["cost_band"]
+    assert 0 < lo <= e["closed_loop_cost"] <= hi
+    assert len(e["reach_band_s"]) == 2 * len(e["reach_times_s"])
+    # a sample elsewhere in the band: not a changed figure
+    e["closed_loop_cost"] *= 1 + 1e-4
+    inside = tmp_path / "inside.json"
+    inside.write_text(json.dumps(data))
+    assert gate("--baseline", str(inside), "--controllers", "pmp") == 0
+    # a band that the run's figure lies far outside of: a changed controller
+    e["cost_band"] = [lo * 10.0, hi * 10.0]
+    outside = tmp_path / "outside.json"
+    outside.write_text(json.dumps(data))
+    assert gate("--baseline", str(outside), "--controllers", "pmp") == 1
+    assert "outside the ensemble band" in capsys.readouterr().out
+
+
+def test_changed_deterministic_figure_of_a_well_posed_entry_fails():
+    """A well-posed entry (no band) is compared to RTOL: a 1e-4 change fails."""
+    from mpc_bench.regress import figure_problems
+
+    base = BaselineEntry(
+        norm_time_median=1.0,
+        step_cpu_s=1e-3,
+        step_cpu_runs_s=(1e-3,),
+        step_median_s=1e-3,
+        calibration_median_s=1e-3,
+        timed_steps=10,
+        iterations=100,
+        closed_loop_cost=1000.0,
+        reach_times_s=(1.0, None),
+        success=True,
+    )
+    assert figure_problems(base, base) == []
+    moved = dataclasses.replace(base, closed_loop_cost=1000.1)
+    assert any("closed_loop_cost" in p for p in figure_problems(moved, base))
+    # the same move against a band that holds it passes; a reach time outside fails
+    banded = dataclasses.replace(
+        base, cost_band=(900.0, 1100.0), reach_band_s=(0.9, 1.1, 2.0, None)
+    )
+    assert figure_problems(moved, banded) == []
+    late = dataclasses.replace(moved, reach_times_s=(1.5, None))
+    assert any("reach time 1" in p for p in figure_problems(late, banded))
 
 
 def test_missing_baseline_is_one_line_exit_2(tmp_path, capsys):

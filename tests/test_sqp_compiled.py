@@ -211,16 +211,16 @@ def test_rti_replay_every_step_of_the_shipped_scenarios(scenario):
 @pytest.mark.parametrize("scenario", list_scenarios())
 def test_converged_replay_every_step_of_the_shipped_scenarios(scenario):
     """Measured over the 6200 steps: costs ≤ 3.7e-14 relative; plans ≤ 2.4e-7 relative (p99
-    1.1e-8), at most 2.9 % of the rounding floor; 76 steps end after a different number of
-    iterations (the stopping test at the rounding floor), none with another status."""
+    1.1e-8), at most 2.9 % of the rounding floor; none with another status.  The number of
+    iterations is the stopping test's verdict at the rounding floor, which the CPU's BLAS
+    kernels decide: 76 steps of 6200 ended after another number on an Intel Xeon, 52 of 1000
+    of one scenario on an AMD EPYC, up to 3 apart.  So the test asserts what must hold on any
+    machine, the same status and the same optimum, and not the iteration count."""
     c, rows = _replay("sqp", scenario)
-    other_count = 0
-    for U, J, status, it, U_n, J_n, status_n, it_n in rows:
+    for U, J, status, _it, U_n, J_n, status_n, _it_n in rows:
         assert status == status_n == "ok"
         assert J == pytest.approx(J_n, rel=COST_RTOL)
         assert np.abs(U - U_n).max() <= floor(J_n, c.cfg.r)
-        other_count += it != it_n
-    assert other_count <= 0.05 * len(rows)
 
 
 @pytest.mark.slow

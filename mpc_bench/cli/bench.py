@@ -7,7 +7,9 @@ from pathlib import Path
 
 from .common import (
     add_executor_arguments,
+    add_members_argument,
     add_set_argument,
+    check_members,
     make_executor,
     names,
     progress_bar,
@@ -41,6 +43,7 @@ def add_arguments(p) -> None:
     )
     add_set_argument(p, "override a setting in every config (repeatable)")
     add_executor_arguments(p)
+    add_members_argument(p)
     p.add_argument(
         "--budget-ms", type=float, default=None, help="real-time budget per step (default 20 ms)"
     )
@@ -90,6 +93,7 @@ def spec_from_args(args):
         scenarios=tuple(select_scenarios(names(args.scenarios))),
         configs=configs,
         common=common,
+        members=check_members(args.members),
     )
 
 

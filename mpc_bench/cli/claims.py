@@ -5,7 +5,14 @@ from __future__ import annotations
 
 import sys
 
-from .common import add_executor_arguments, make_executor, names, progress_bar
+from .common import (
+    add_executor_arguments,
+    add_members_argument,
+    check_members,
+    make_executor,
+    names,
+    progress_bar,
+)
 
 
 def add_arguments(p) -> None:
@@ -14,6 +21,7 @@ def add_arguments(p) -> None:
     )
     p.add_argument("--out", default=None, help="also write the Markdown tables to this file")
     add_executor_arguments(p)
+    add_members_argument(p)
 
 
 def main(args) -> int:
@@ -24,11 +32,12 @@ def main(args) -> int:
     scenarios = select_scenarios(names(args.scenarios))
     if args.out:
         io.check_out_file(args.out)
-    n = len(claims_cells(scenarios))
+    members = check_members(args.members)
+    n = len(claims_cells(scenarios, members))
     executor = make_executor(args, n)
     bar = progress_bar(args, n)
     try:
-        rows, metrics, interrupted = run_claims(scenarios, executor, bar)
+        rows, metrics, interrupted = run_claims(scenarios, executor, bar, members)
     finally:
         bar.close()
     if interrupted:

@@ -52,6 +52,25 @@ def add_set_argument(parser, help: str = "override a setting (repeatable)") -> N
     )
 
 
+def add_members_argument(p) -> None:
+    """`--members M`: every cell as an ensemble of M seeded members (docs/ensembles.md)."""
+    p.add_argument(
+        "--members",
+        type=int,
+        default=1,
+        metavar="M",
+        help="run every cell M times: member 0 unperturbed, members 1..M-1 under the "
+        "perturbation models of the setting perturb (default initial) with the seed of the "
+        "setting seed; tables report median [p5-p95] over the members (default 1)",
+    )
+
+
+def check_members(m: int) -> int:
+    if m < 1:
+        raise ConfigError(f"--members {m} must be an integer >= 1")
+    return m
+
+
 def add_executor_arguments(p, what: str = "cells") -> None:
     p.add_argument(
         "--jobs",
