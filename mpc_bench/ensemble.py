@@ -6,9 +6,9 @@ the gate make of M members of one cell:
 
 - :func:`distribution`: median, p5, p95, min and max over the members (linear interpolation
   between order statistics, numpy's default, so that M = 1 gives the value itself);
-- :func:`rounding_sensitive`: whether a metric's spread under ``perturb = initial`` alone exceeds
-  :data:`SENSITIVE_RTOL` of its size: such a metric is a property of the rounding, not of the
-  controller, and the report flags it;
+- :func:`rounding_sensitive`: whether a metric's spread under ``perturb = initial`` alone
+  exceeds :data:`SENSITIVE_RTOL` of its size and :data:`SENSITIVE_ATOL`: such a metric is a
+  property of the rounding, not of the controller, and the report flags it;
 - :func:`wilson_interval` and :func:`verdict`: a claim that holds in k of M members reads
   "yes" when the lower end of the 95 % Wilson score interval of k/M is at least
   :data:`YES_AT`, "no" when its upper end is at most :data:`NO_AT`, else "mixed (k/M)".
@@ -32,12 +32,13 @@ Z95 = 1.959963984540054
 YES_AT = 0.8
 #: and "no" when its upper end is at most this share
 NO_AT = 0.2
-#: a metric whose p5-p95 spread under ``initial`` alone exceeds this relative size (of the
-#: larger of |median| and :data:`SENSITIVE_FLOOR`) is rounding-sensitive: the exact solvers
-#: stop at tolerances of 1e-6 to 1e-9 relative and move by far less than this under ε = 1e-9
+#: a metric whose p5-p95 spread under ``initial`` alone exceeds this share of |median| (and
+#: :data:`SENSITIVE_ATOL`) is rounding-sensitive: the exact solvers stop at tolerances of 1e-6
+#: to 1e-9 relative and move by far less than this under ε = 1e-9
 SENSITIVE_RTOL = 1e-6
-#: absolute floor of the scale of that test (a metric near 0, such as a gap of 1e-15)
-SENSITIVE_FLOOR = 1e-9
+#: and a spread below this is never sensitive (a gap of 6e-14 that moves by 1e-14 is rounding
+#: noise of a number at the rounding floor, not an amplified one)
+SENSITIVE_ATOL = 1e-9
 
 
 @dataclass(frozen=True)
@@ -79,7 +80,7 @@ def rounding_sensitive(d: Distribution) -> bool:
     """Whether the spread of ``d`` exceeds :data:`SENSITIVE_RTOL` of its size."""
     if d.n < 2:
         return False
-    return d.spread > SENSITIVE_RTOL * max(abs(d.median), SENSITIVE_FLOOR)
+    return d.spread > max(SENSITIVE_RTOL * abs(d.median), SENSITIVE_ATOL)
 
 
 def wilson_interval(k: int, n: int, z: float = Z95) -> tuple[float, float]:

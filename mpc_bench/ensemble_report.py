@@ -112,7 +112,8 @@ def ensemble_markdown(rows: Sequence[EnsembleRow]) -> str:
         f"Each value is the median [p5–p95] over the members (perturb = {models}, up to "
         f"{members} members; member 0 unperturbed); {SENSITIVE_MARK} marks a "
         "rounding-sensitive metric: its spread under the initial-state perturbation alone "
-        "exceeds 1e-6 of its size, so one run's value is one draw of the rounding. min / max "
+        "exceeds 1e-6 of its size (and 1e-9), so one run's value is one draw of the rounding. "
+        "min / max "
         "are in ensemble.csv.\n"
     ]
     scenarios = list(dict.fromkeys(r.scenario for r in rows))

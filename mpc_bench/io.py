@@ -195,4 +195,36 @@ def environment() -> dict[str, Any]:
         "cores": os.cpu_count(),
         "threads_env": {k: os.environ.get(k) for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")},
         "packages": versions,
+        "kernels": kernels(),
     }
+
+
+def kernels() -> dict[str, str | None]:
+    """What decides a rounding-sensitive run's numbers on this CPU (docs/ensembles.md): the
+    BLAS library and the core type whose kernels it runs (``OPENBLAS_CORETYPE`` forces one),
+    and the SIMD feature groups numpy dispatches to."""
+    import numpy  # noqa: F401  (loads numpy's BLAS, so that threadpoolctl can see it)
+
+    out: dict[str, str | None] = {
+        "blas": None,
+        "blas_coretype": None,
+        "openblas_coretype_env": os.environ.get("OPENBLAS_CORETYPE"),
+        "numpy_simd": None,
+    }
+    try:
+        from threadpoolctl import threadpool_info
+
+        for lib in threadpool_info():
+            if lib.get("user_api") == "blas":
+                out["blas"] = f"{lib.get('internal_api')} {lib.get('version')}"
+                out["blas_coretype"] = lib.get("architecture")
+                break
+    except Exception:  # threadpoolctl missing or failing: the kernels are unknown, not an error
+        pass
+    try:
+        from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+
+        out["numpy_simd"] = ",".join(k for k in __cpu_dispatch__ if __cpu_features__.get(k))
+    except ImportError:
+        pass
+    return out

@@ -18,6 +18,7 @@ import time
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -264,13 +265,16 @@ def open_loop_bench(
     from .controllers import build_controller
     from .robot import load_undercarriage
     from .run import run_settings
-    from .scenario import load_scenario
+    from .scenario import Scenario, load_scenario
 
     peak = cpu_peak()
     rows = []
     n_states = 0
     for name in controllers:
-        recorded = [(load_scenario(s), *_recorded_states(name, s, stride)) for s in scenarios]
+        recorded: list[tuple[Scenario, Any, Any]] = []
+        for s in scenarios:
+            states_s, targets_s = _recorded_states(name, s, stride)
+            recorded.append((load_scenario(s), states_s, targets_s))
         n_states = sum(len(x) for _, x, _ in recorded)
         for backend in backends:
             wall, cpu, per_it, its = [], [], [], []

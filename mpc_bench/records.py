@@ -208,6 +208,11 @@ class Environment:
     cores: int = metric("count", "logical CPU cores")
     threads_env: dict[str, str | None] = metric("-", "BLAS/OpenMP thread variables")
     packages: dict[str, str | None] = metric("-", "versions of the packages that matter")
+    #: the BLAS library and core type and numpy's dispatched SIMD groups (io.kernels); None
+    #: in records written before it was recorded
+    kernels: dict[str, str | None] | None = metric(
+        "-", "BLAS library, its core type, numpy's SIMD groups", default=None
+    )
 
 
 @dataclass(frozen=True)

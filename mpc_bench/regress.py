@@ -57,9 +57,13 @@ gate"): 0 false alarms and 11 of 11 caught at 1.15.
 
 The gate fails (exit 1) when a normalised time exceeds ``baseline × threshold``, a
 cross-normalised ratio exceeds the relative threshold, or a deterministic figure changed:
-iterations must be equal, closed-loop cost and reach times equal within ``RTOL`` (relative) /
-``ATOL`` (absolute) — they depend only on floating-point arithmetic, which is reproducible on
-one machine; the tolerance only absorbs BLAS summation-order effects.
+total iterations within ``ITER_RTOL`` (1 %), closed-loop cost and reach times within ``RTOL``
+(relative) / ``ATOL`` (absolute) for a well-posed entry.  A rounding-sensitive entry (fixed-step
+``pmp``, :func:`mpc_bench.ensemble.fixed_step_sensitive`) amplifies rounding: its closed loop is
+one draw of a distribution that another CPU's BLAS kernels draw differently, so its baseline
+holds an ensemble band (``--update`` runs :data:`BAND_MEMBERS` members under
+``perturb=initial``) and its cost and reach times are judged by that band, widened by
+:data:`BAND_COST_FACTOR` and :data:`BAND_REACH_S` (docs/ensembles.md).
 
 ``MPC_BENCH_TEST_SLOWDOWN="pmp=0.002[,name=x1.25...]"`` is a **test-only** hook: it adds that
 many seconds of busy CPU time to every timed step of the named controller, or with ``xF`` makes
@@ -101,6 +105,10 @@ PROCESSES = 3
 CHUNK = 10  #: controller steps between two calibration chunks
 CAL_UNITS = 5  #: calibration units per calibration chunk (the first one is a warm-up)
 RTOL = 1e-6  #: relative tolerance of closed-loop cost and reach times
+#: relative tolerance of the total iterations: a converged solver's stopping test at the
+#: rounding floor ends a few steps an iteration earlier or later under another CPU's BLAS
+#: kernels (converged sqp on fig4: 1170 against 1172 of 500 steps under OpenBLAS Sandybridge)
+ITER_RTOL = 0.01
 ATOL = 1e-9  #: absolute tolerance of the same [s or cost units]
 SLOWDOWN_ENV = "MPC_BENCH_TEST_SLOWDOWN"
 #: controllers with a compiled tier; the gate times them as ``name[c]`` too (compiler present)
@@ -512,8 +520,10 @@ def figure_problems(now: BaselineEntry, base: BaselineEntry) -> list[str]:
     closed-loop cost and reach times are one sample of a distribution that another CPU's BLAS
     kernels draw differently (docs/ensembles.md)."""
     problems = []
-    if now.iterations != base.iterations:
-        problems.append(f"iterations {now.iterations} != {base.iterations}")
+    if abs(now.iterations - base.iterations) > ITER_RTOL * base.iterations:
+        problems.append(
+            f"iterations {now.iterations} != {base.iterations} (more than {ITER_RTOL:.0%} apart)"
+        )
     if base.cost_band:
         return problems + band_problems(now, base)
     if not _close(now.closed_loop_cost, base.closed_loop_cost):
@@ -564,8 +574,10 @@ def band_problems(now: BaselineEntry, base: BaselineEntry) -> list[str]:
     return problems
 
 
-def figure_band(name: str, members: int = BAND_MEMBERS) -> dict[str, tuple]:
-    """``cost_band`` and ``reach_band_s`` of entry ``name``: its workload's closed loop in
+def figure_band(
+    name: str, members: int = BAND_MEMBERS
+) -> tuple[tuple[float, float], tuple[float | None, ...]]:
+    """(``cost_band``, ``reach_band_s``) of entry ``name``: its workload's closed loop in
     ``members`` members under ``perturb=initial`` (member 0 the plain run)."""
     from .run import run_cell
     from .scenario import load_scenario
@@ -585,7 +597,7 @@ def figure_band(name: str, members: int = BAND_MEMBERS) -> dict[str, tuple]:
             flat += [min(reached) if reached else None, None]
         else:
             flat += [min(reached), max(reached)]
-    return {"cost_band": (min(costs), max(costs)), "reach_band_s": tuple(flat)}
+    return (min(costs), max(costs)), tuple(flat)
 
 
 def _with_bands(now: dict[str, BaselineEntry]) -> dict[str, BaselineEntry]:
@@ -599,7 +611,8 @@ def _with_bands(now: dict[str, BaselineEntry]) -> dict[str, BaselineEntry]:
     for n, e in now.items():
         controller, backend = split_entry(n)
         if fixed_step_sensitive(controller, resolve(backend)):
-            e = dataclasses.replace(e, **figure_band(n))
+            cost_band, reach_band = figure_band(n)
+            e = dataclasses.replace(e, cost_band=cost_band, reach_band_s=reach_band)
         out[n] = e
     return out
 

@@ -167,6 +167,7 @@ def report_markdown(
     meta = [
         ["date", env["date"]],
         ["CPU", f"{env['cpu']} ({env['cores']} cores)"],
+        ["BLAS kernels", ", ".join(f"{k}={v}" for k, v in env["kernels"].items())],
         ["platform", env["platform"]],
         ["python", env["python"]],
         ["threads", ", ".join(f"{k}={v}" for k, v in env["threads_env"].items())],

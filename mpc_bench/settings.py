@@ -325,7 +325,7 @@ _OTHER = [
     ),
     Setting(
         "timing_jitter",
-        0.02,
+        0.05,
         "s",
         "perturb timing: sigma of the set-point switching times",
         float,

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import json
 import math
+from typing import Any
 
+from .. import tables
 from ..errors import ConfigError, MpcBenchError
-from .common import add_set_argument, warn_unread
+from .common import add_members_argument, add_set_argument, check_members, warn_unread
 
 
 # ----------------------------------------------------------------------------- list
@@ -124,25 +126,67 @@ def add_run_arguments(p) -> None:
     add_set_argument(p)
     p.add_argument("--out", default="results/runs", help="output folder (default results/runs)")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    add_members_argument(p)
 
 
 def main_run(args) -> int:
     from ..io import ensure_out_dir
+    from ..perturb import member_overrides
     from ..report import summary_text
-    from ..run import run_cell, write_run
+    from ..run import cell_name, run_cell, write_run
     from ..settings import parse_assignments
 
     overrides = parse_assignments(args.sets)
+    members = check_members(args.members)
     warn_unread(overrides, [args.controller])
     ensure_out_dir(args.out)
-    outcome = run_cell(args.scenario, args.controller, overrides)
-    d = write_run(outcome, args.out)
+    outcomes, dirs = [], []
+    for m in range(members):  # member 0 first: the unperturbed run, in the plain folder
+        outcome = run_cell(
+            args.scenario, args.controller, {**overrides, **member_overrides(m, members)}
+        )
+        name = cell_name(outcome.scenario.name, args.controller)
+        dirs.append(write_run(outcome, args.out, name if m == 0 else f"{name}__m{m:03d}"))
+        outcomes.append(outcome)
     if args.json:
-        print(json.dumps(outcome.record.to_dict()["metrics"], indent=2))
-    else:
-        print(summary_text(outcome))
-        print(f"\nwrote {d / 'run.json'} and {d / 'trace.csv'}")
+        data: dict[str, Any] = outcomes[0].record.to_dict()["metrics"]
+        if members > 1:
+            data = {"members": [o.record.to_dict()["metrics"] for o in outcomes]}
+            data["ensemble"] = _ensemble_json([o.metrics for o in outcomes])
+        print(json.dumps(data, indent=2))
+        return 0
+    print(summary_text(outcomes[0]))
+    if members > 1:
+        print(f"\nensemble of {members} members (perturb = {outcomes[0].settings['perturb']}):")
+        print(_ensemble_text([o.metrics for o in outcomes]))
+    shown = dirs[0] if members == 1 else f"{dirs[0]} and {members - 1} member folders beside it"
+    print(f"\nwrote run.json and trace.csv in {shown}")
     return 0
+
+
+def _ensemble_json(metrics) -> dict[str, Any]:
+    """Per metric of the ensemble tables: median, p5, p95, min, max over the members."""
+    from ..ensemble import distribution
+    from ..ensemble_report import ENSEMBLE_METRICS
+
+    out = {}
+    for em in ENSEMBLE_METRICS:
+        d = distribution([em.get(m) for m in metrics])
+        out[em.name] = {"median": d.median, "p5": d.p5, "p95": d.p95, "min": d.min, "max": d.max}
+    return out
+
+
+def _ensemble_text(metrics) -> str:
+    """The ensemble's distributions as a terminal table (member 0 is the run above)."""
+    from ..ensemble import distribution, rounding_sensitive
+    from ..ensemble_report import ENSEMBLE_METRICS
+
+    rows = []
+    for em in ENSEMBLE_METRICS:
+        d = distribution([em.get(m) for m in metrics])
+        flag = "rounding-sensitive" if em.closed_loop and rounding_sensitive(d) else ""
+        rows.append([em.title, d.text(em.fmt), format(d.min, em.fmt), format(d.max, em.fmt), flag])
+    return tables.terminal(["metric", "median [p5-p95]", "min", "max", ""], rows)
 
 
 # ----------------------------------------------------------------------------- solve

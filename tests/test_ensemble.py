@@ -1,0 +1,220 @@
+"""Ensembles (docs/ensembles.md): seeded perturbation members, distributions, verdicts over
+members, and results that hold under another CPU's BLAS kernels."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from mpc_bench.claims import over_members
+from mpc_bench.ensemble import (
+    distribution,
+    fixed_step_sensitive,
+    intervals_overlap,
+    rounding_sensitive,
+    verdict,
+    wilson_interval,
+)
+from mpc_bench.errors import ConfigError
+from mpc_bench.perturb import MODELS, PerturbSpec, parse_models, perturbed_scenario
+from mpc_bench.robot import load_undercarriage
+from mpc_bench.run import run_cell
+from mpc_bench.scenario import load_scenario
+from mpc_bench.settings import resolve
+from mpc_bench.sim import ClosedLoop
+
+
+# ---------------------------------------------------------------------------- verdicts
+@pytest.mark.parametrize(("n", "yes_from", "no_upto"), [(16, 16, 0), (64, 58, 6)])
+def test_verdict_thresholds_of_the_wilson_rule(n, yes_from, no_upto):
+    words = [verdict(k, n) for k in range(n + 1)]
+    assert [k for k, w in enumerate(words) if w == "yes"] == list(range(yes_from, n + 1))
+    assert [k for k, w in enumerate(words) if w == "no"] == list(range(no_upto + 1))
+    assert words[n // 2] == f"mixed ({n // 2}/{n})"
+
+
+def test_wilson_interval_against_the_closed_form():
+    lo, hi = wilson_interval(8, 10)
+    # Wilson (1927), p = 0.8, n = 10, z = 1.96: [0.4902, 0.9433]
+    assert lo == pytest.approx(0.4902, abs=1e-4) and hi == pytest.approx(0.9433, abs=1e-4)
+    assert wilson_interval(0, 5)[0] == 0.0 and wilson_interval(5, 5)[1] == 1.0
+    with pytest.raises(ValueError):
+        wilson_interval(3, 2)
+    assert intervals_overlap((15, 16), (14, 16)) and not intervals_overlap((16, 16), (2, 16))
+
+
+def test_over_members_counts_each_claim():
+    def v(holds):
+        return {"scenario": "s", "claim": "c", "holds": holds, "evidence": "e"}
+
+    members = [[v(True)]] * 15 + [[v(False)]]
+    (one,) = over_members(members)
+    assert (one["k"], one["n"], one["word"]) == (15, 16, "mixed (15/16)")
+    (all_,) = over_members([[v(True)]] * 16)
+    assert all_["word"] == "yes" and all_["holds"] is True
+    (none,) = over_members([[v(None)]] * 16)  # undecidable counts as not holding
+    assert none["word"] == "no" and none["holds"] is False
+
+
+def test_distribution_and_sensitivity():
+    d = distribution([1.0, 2.0, 3.0, math.nan])
+    assert (d.n, d.median, d.min, d.max) == (3, 2.0, 1.0, 3.0)
+    assert d.p5 == pytest.approx(1.1) and d.p95 == pytest.approx(2.9)
+    assert rounding_sensitive(d)
+    assert not rounding_sensitive(distribution([5.0, 5.0 * (1 + 1e-9)]))
+    assert not rounding_sensitive(distribution([7.0]))  # one member: nothing to judge
+    assert distribution([]).n == 0 and distribution([2.0]).text() == "2"
+
+
+# ---------------------------------------------------------------------------- members
+def test_perturb_models_parse_and_refuse():
+    assert parse_models("none") == () and parse_models("all") == MODELS
+    assert parse_models("model+initial") == ("initial", "model")  # canonical order
+    with pytest.raises(ConfigError, match="unknown model 'inital'"):
+        parse_models("inital")
+    with pytest.raises(ConfigError, match="member = 3 must be < members = 3"):
+        from mpc_bench.settings import check_together
+
+        check_together(resolve({"member": 3, "members": 3}))
+
+
+def _spec(member, models="all", **kw):
+    return PerturbSpec.from_settings(
+        resolve({"member": member, "members": 8, "perturb": models, **kw})
+    )
+
+
+def test_member_zero_draws_nothing_and_members_draw_their_own():
+    sc = load_scenario("fig4_four_targets")
+    assert perturbed_scenario(sc, _spec(0)) is sc
+    a, b = perturbed_scenario(sc, _spec(1)), perturbed_scenario(sc, _spec(2))
+    assert a.initial != sc.initial and a.initial != b.initial
+    assert np.abs(np.subtract(a.initial, sc.initial)).max() < 1e-7  # eps_initial = 1e-9
+    # the same member gives the same draws; another seed others
+    assert perturbed_scenario(sc, _spec(1)) == a
+    assert perturbed_scenario(sc, _spec(1, seed=5)).initial != a.initial
+    # a model's draws do not depend on which other models run
+    assert perturbed_scenario(sc, _spec(1, "initial")).initial == a.initial
+    # timing: the set points keep their order and their targets
+    t0 = [sp.t for sp in sc.setpoints]
+    t1 = [sp.t for sp in a.setpoints]
+    assert t1 != t0 and all(x < y for x, y in zip(t1, t1[1:], strict=False))
+    assert [(sp.phi, sp.theta) for sp in a.setpoints] == [(sp.phi, sp.theta) for sp in sc.setpoints]
+
+
+def test_model_mismatch_scales_the_plant_only():
+    robot = load_undercarriage("cob3")
+    sc = load_scenario("fig4_four_targets")
+    loop = ClosedLoop(sc, robot, resolve({"member": 1, "members": 2, "perturb": "model"}))
+    plant = loop.perturbation.plant_robot(robot)
+    rel = np.abs(plant.positions / robot.positions - 1.0)
+    assert 0 < rel.max() <= 0.02
+    assert plant.wheel_radius != robot.wheel_radius and plant.d_max == robot.d_max
+    assert ClosedLoop(sc, robot, resolve({})).perturbation.plant_robot(robot) is robot
+
+
+def test_member_zero_of_an_ensemble_is_the_plain_run_bit_for_bit():
+    sc = load_scenario("fig5_singular_passes").truncated(2.0)
+    plain = run_cell(sc, "pmp", {"gap_every": 0}, keep_steps=True)
+    m0 = run_cell(sc, "pmp", {"gap_every": 0, "member": 0, "members": 4, "perturb": "all"},
+                  keep_steps=True)  # fmt: skip
+    assert np.array_equal(plain.trace.x0, m0.trace.x0)
+    assert np.array_equal(plain.trace.u, m0.trace.u)
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_every_model_moves_the_closed_loop(model):
+    sc = load_scenario("fig4_four_targets").truncated(3.0)
+    ov = {"gap_every": 0, "members": 2, "perturb": model}
+    a = run_cell(sc, "pf", {**ov, "member": 0}, keep_steps=True)
+    b = run_cell(sc, "pf", {**ov, "member": 1}, keep_steps=True)
+    assert not np.array_equal(a.trace.meas, b.trace.meas)
+    assert b.record.settings["perturb"] == model and b.record.settings["member"] == 1
+
+
+# ------------------------------------------------------- well posed or rounding-sensitive
+def _spread(scenario, controller, overrides, members=6):
+    peaks, costs = [], []
+    for m in range(members):
+        ov = {"gap_every": 0, **overrides, "member": m, "members": members, "perturb": "initial"}
+        met = run_cell(scenario, controller, ov).metrics
+        peaks.append(met.steer_rate_peak_cmd)
+        costs.append(met.closed_loop_cost)
+    return distribution(peaks), distribution(costs)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario", ["fig4_four_targets", "fig5_singular_passes"])
+@pytest.mark.parametrize(
+    ("controller", "overrides"),
+    [("ipopt", {}), ("fatrop", {}), ("sqp", {}), ("pmp", {"step": "gbb"})],
+)
+def test_exact_references_and_gbb_have_no_spread_under_initial(scenario, controller, overrides):
+    """Measured (6 members): peaks agree to < 1e-9 relative, costs to < 1e-8."""
+    peak, cost = _spread(scenario, controller, overrides)
+    assert not rounding_sensitive(peak) and not rounding_sensitive(cost)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario", ["fig4_four_targets", "fig5_singular_passes"])
+def test_fixed_step_pmp_has_a_spread_under_initial(scenario):
+    """Measured (6 members): fig5 peaks 7.8-14.7 rad/s, fig4 costs 1.5e5-3.4e5."""
+    peak, cost = _spread(scenario, "pmp", {})
+    assert rounding_sensitive(cost) and peak.max / peak.min > 1.05
+    assert fixed_step_sensitive("pmp", resolve({}))
+    assert not fixed_step_sensitive("pmp", resolve({"step": "gbb"}))
+
+
+# ---------------------------------------------------------- another CPU's BLAS kernels
+#: OpenBLAS core types every x86-64 CPU can execute (the kernels the CPU would not pick)
+CORETYPES = ("Prescott", "Sandybridge")
+
+_PROBE = """
+import json, sys
+from mpc_bench.run import run_cell
+out = {}
+for label, ctrl, ov in [("ipopt", "ipopt", {}), ("pmp-gbb", "pmp", {"step": "gbb"}),
+                        ("pf", "pf", {}), ("pmp", "pmp", {})]:
+    m = run_cell("fig5_singular_passes", ctrl, {"gap_every": 0, **ov}).metrics
+    out[label] = [m.closed_loop_cost, m.steer_rate_peak_cmd, m.r_min]
+print(json.dumps(out))
+"""
+
+
+def _probe(coretype: str | None) -> dict:
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
+    env.pop("OPENBLAS_CORETYPE", None)
+    if coretype:
+        env["OPENBLAS_CORETYPE"] = coretype
+    done = subprocess.run(
+        [sys.executable, "-c", _PROBE], env=env, capture_output=True, text=True, check=True
+    )
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.slow
+def test_well_posed_results_hold_under_other_blas_kernels():
+    """The well-posed cells give the same figures under every OpenBLAS core type (measured:
+    costs within 1e-8 relative); fixed-step pmp is one draw per kernel (measured on fig5:
+    peaks 7.9-26 rad/s), so it is reported as an ensemble and never compared exactly."""
+    runs = {ct: _probe(ct) for ct in (None, *CORETYPES)}
+    ref = runs[None]
+    for ct, got in runs.items():
+        for label in ("ipopt", "pmp-gbb", "pf"):
+            np.testing.assert_allclose(got[label], ref[label], rtol=1e-6, err_msg=f"{ct} {label}")
+        assert math.isfinite(got["pmp"][0]) and got["pmp"][0] > 0
+
+
+def test_run_records_name_the_member_and_the_models():
+    sc = load_scenario("fig4_four_targets").truncated(0.2)
+    out = run_cell(sc, "pf", {"member": 2, "members": 3, "perturb": "initial+delay", "seed": 4})
+    s = out.record.settings
+    assert (s["member"], s["members"], s["perturb"], s["seed"]) == (2, 3, "initial+delay", 4)
+    # the record keeps the nominal scenario: the draws are named by the settings
+    assert tuple(out.record.scenario_def["initial"].values()) == sc.initial
