@@ -33,9 +33,10 @@ YES_AT = 0.8
 #: and "no" when its upper end is at most this share
 NO_AT = 0.2
 #: a metric whose p5-p95 spread under ``initial`` alone exceeds this share of |median| (and
-#: :data:`SENSITIVE_ATOL`) is rounding-sensitive: the exact solvers stop at tolerances of 1e-6
-#: to 1e-9 relative and move by far less than this under ε = 1e-9
-SENSITIVE_RTOL = 1e-6
+#: :data:`SENSITIVE_ATOL`) is rounding-sensitive.  Measured under ε = 1e-9 on the paper
+#: scenarios: the exact solvers and pmp with ``gbb`` spread by at most 1.5e-6 relative (their
+#: stopping tolerances), fixed-step pmp by 10-100 %; 1e-4 lies between with margins both ways
+SENSITIVE_RTOL = 1e-4
 #: and a spread below this is never sensitive (a gap of 6e-14 that moves by 1e-14 is rounding
 #: noise of a number at the rounding floor, not an amplified one)
 SENSITIVE_ATOL = 1e-9

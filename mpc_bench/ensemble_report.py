@@ -20,7 +20,7 @@ from .ensemble import Distribution, distribution, rounding_sensitive
 from .executor import Cell
 from .metrics import oscillations
 from .perturb import parse_models
-from .records import RunMetrics
+from .records import RunMetrics, timing_metric
 from .results import label
 
 
@@ -77,20 +77,46 @@ class EnsembleRow:
     sensitive: bool | None
 
 
-def ensemble_rows(cells: Sequence[Cell]) -> list[EnsembleRow]:
+def _flat_value(name: str) -> Callable[[RunMetrics], float]:
+    def get(m: RunMetrics) -> float:
+        for n, v, _ in m.flat():
+            if n == name:
+                return math.nan if v is None else float(v)
+        return math.nan
+
+    return get
+
+
+def every_metric(m: RunMetrics) -> tuple[EnsembleMetric, ...]:
+    """:data:`ENSEMBLE_METRICS`, then every other number of ``m.flat()`` (each reach time,
+    each tracking, limit and gap figure): what ``ensemble.csv`` holds."""
+    shown = {em.name for em in ENSEMBLE_METRICS}
+    more = tuple(
+        EnsembleMetric(n, n, ".3g", _flat_value(n), not timing_metric(n))
+        for n, v, _ in m.flat()
+        if n not in shown and (v is None or isinstance(v, int | float))
+    )
+    return ENSEMBLE_METRICS + more
+
+
+def ensemble_rows(cells: Sequence[Cell], every: bool = False) -> list[EnsembleRow]:
     """Distributions over the members of every scenario × controller label that has more
-    than one finished member (cells without ensembles give none)."""
-    groups: dict[tuple[str, str], list[Cell]] = {}
+    than one finished member (cells without ensembles give none): of the report's
+    :data:`ENSEMBLE_METRICS`, or with ``every`` of every metric (:func:`every_metric`)."""
+    groups: dict[tuple[str, str], list[RunMetrics]] = {}
+    models_of: dict[tuple[str, str], tuple[str, ...]] = {}
     for c in cells:
         if c.status in ("ok", "resumed") and c.record is not None:
-            groups.setdefault((c.scenario, label(c)), []).append(c)
+            key = (c.scenario, label(c))
+            groups.setdefault(key, []).append(c.record.metrics)
+            models_of[key] = parse_models(c.settings.get("perturb", "none"))
     out = []
     for (sc, lab), members in groups.items():
         if len(members) < 2:
             continue
-        models = parse_models(members[-1].settings.get("perturb", "none"))
-        for em in ENSEMBLE_METRICS:
-            d = distribution([em.get(c.record.metrics) for c in members if c.record])
+        models = models_of[(sc, lab)]
+        for em in every_metric(members[0]) if every else ENSEMBLE_METRICS:
+            d = distribution([em.get(m) for m in members])
             judged = em.closed_loop and models == ("initial",)
             out.append(
                 EnsembleRow(sc, lab, em, d, models, rounding_sensitive(d) if judged else None)
@@ -112,7 +138,7 @@ def ensemble_markdown(rows: Sequence[EnsembleRow]) -> str:
         f"Each value is the median [p5–p95] over the members (perturb = {models}, up to "
         f"{members} members; member 0 unperturbed); {SENSITIVE_MARK} marks a "
         "rounding-sensitive metric: its spread under the initial-state perturbation alone "
-        "exceeds 1e-6 of its size (and 1e-9), so one run's value is one draw of the rounding. "
+        "exceeds 1e-4 of its size (and 1e-9), so one run's value is one draw of the rounding. "
         "min / max "
         "are in ensemble.csv.\n"
     ]
@@ -177,3 +203,35 @@ def ensemble_csv_rows(rows: Sequence[EnsembleRow]) -> list[list[Any]]:
         ]
         for r in rows
     ]
+
+
+def ensemble_claims_markdown(cells: Sequence[Cell]) -> str:
+    """The paper's step claims over the members of a bench (default config): each subject of
+    :data:`mpc_bench.claims.SUBJECTS` that ran (``pmp``, ``sqp``; ``pmp-gbb`` is a claims run
+    of its own) against ``pf``, as k of M members (empty without ensembles or without pf)."""
+    from . import claims
+
+    per_member: dict[int, dict[tuple[str, str], RunMetrics]] = {}
+    for c in cells:
+        if c.config == "default" and c.status in ("ok", "resumed") and c.record is not None:
+            per_member.setdefault(c.member, {})[(c.scenario, c.controller)] = c.record.metrics
+    if len(per_member) < 2 or 0 not in per_member:
+        return ""
+    # a moving set point (set points too short to judge): the tracking claims, not these
+    tracked = {s for (s, _), m in per_member[0].items() if m.setpoints_judged < m.setpoints}
+    lists = []
+    for _, metrics in sorted(per_member.items()):
+        step = {k: v for k, v in metrics.items() if k[0] not in tracked}
+        subjects = [lab for lab, _, _ in claims.SUBJECTS if any(k[1] == lab for k in step)]
+        lists.append([v for sub in subjects for v in claims.verdicts(step, "pf", sub)])
+    if not lists[0]:
+        return ""
+    body = [
+        [v["scenario"], v["claim"], claims.holds_text(v), v["evidence"]]
+        for v in claims.over_members(lists)
+    ]
+    return tables.markdown(
+        ["scenario", "claim", "holds", "evidence (member 0)"],
+        body,
+        f"Ensemble verdicts: against pf, over {len(lists)} members",
+    )

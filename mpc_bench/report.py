@@ -21,6 +21,7 @@ import numpy as np
 from . import io, tables
 from .ensemble_report import (
     ENSEMBLE_HEADER,
+    ensemble_claims_markdown,
     ensemble_csv_rows,
     ensemble_markdown,
     ensemble_rows,
@@ -636,10 +637,12 @@ def write_all(
     )
     ens = ensemble_rows(cells)
     if ens:
-        paths.append(
-            io.atomic_write_csv(store.out / "ensemble.csv", ENSEMBLE_HEADER, ensemble_csv_rows(ens))
-        )
+        every = ensemble_csv_rows(ensemble_rows(cells, every=True))
+        paths.append(io.atomic_write_csv(store.out / "ensemble.csv", ENSEMBLE_HEADER, every))
         md = md.rstrip("\n") + "\n\n" + ensemble_markdown(ens)
+        verdicts = ensemble_claims_markdown(cells)
+        if verdicts:
+            md = md.rstrip("\n") + "\n\n" + verdicts
     if qp_compare is not None:
         from .qp_compare import write_tables
 

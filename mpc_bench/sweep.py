@@ -16,6 +16,7 @@ from typing import Any
 
 from .errors import ConfigError
 from .executor import Cell
+from .perturb import member_overrides
 from .scenario import Scenario
 
 TUNE_GAP_EVERY = 10  #: default of --gap-every: J* on every 10th step keeps sweeps fast
@@ -52,8 +53,12 @@ class SweepSpec:
     scenarios: tuple[tuple[str, Scenario], ...]  #: (source for load_scenario, scenario)
     controllers: tuple[str, ...]
     fixed: dict[str, Any] = field(default_factory=dict)  #: overrides common to every cell
+    #: ensemble size M (docs/ensembles.md): every cell runs as members 0..M-1
+    members: int = 1
 
     def __post_init__(self) -> None:
+        if int(self.members) != self.members or self.members < 1:
+            raise ConfigError(f"--members {self.members} must be an integer >= 1")
         if not self.axes:
             raise ConfigError(
                 "nothing to sweep: give --K, --N, --iterations or --sweep KEY=VALUES, "
@@ -170,26 +175,28 @@ def build_sweep(spec: SweepSpec) -> Sweep:
     from .run import n_control_steps, run_settings
 
     n = len(spec.scenarios) * len(spec.controllers) * math.prod(len(v) for v in spec.axes.values())
-    check_cell_count(n, "the sweep")
+    check_cell_count(n * spec.members, "the sweep")
     cells, values = [], {}
     for source, sc in spec.scenarios:
         for ctrl in spec.controllers:
             for combo in itertools.product(*spec.axes.values()):
                 vals = dict(zip(spec.axes, combo, strict=True))
-                overrides = {**spec.fixed, **vals}
-                settings = run_settings(sc, overrides)
-                cell = Cell(
-                    sc.name,
-                    source,
-                    ctrl,
-                    config_name(vals),
-                    overrides,
-                    settings,
-                    n_control_steps(sc, settings),
-                    vals,
-                )
-                cells.append(cell)
-                values[cell.name] = vals
+                for m in range(spec.members):
+                    overrides = {**spec.fixed, **vals, **member_overrides(m, spec.members)}
+                    settings = run_settings(sc, overrides)
+                    cell = Cell(
+                        sc.name,
+                        source,
+                        ctrl,
+                        config_name(vals),
+                        overrides,
+                        settings,
+                        n_control_steps(sc, settings),
+                        vals,
+                        member=m,
+                    )
+                    cells.append(cell)
+                    values[cell.name] = vals
     return Sweep(
         dict(spec.axes),
         cells,

@@ -13,6 +13,7 @@ the p99 optimality gap, the divergence boundary in K, and ``summary.md``; figure
 from __future__ import annotations
 
 import math
+import statistics
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +31,7 @@ TIMING_COLUMNS = ("time_p50_s", "time_p99_s", "deadline_misses")
 METRIC_COLUMNS = (
     "scenario",
     "controller",
+    "member",
     "status",
     "diverged",
     "diverged_steps",
@@ -109,6 +111,7 @@ def is_diverged(m: RunMetrics) -> bool:
 def cell_row(sweep: Sweep, cell, record: RunRecord | None) -> dict[str, Any]:
     row: dict[str, Any] = dict(sweep.values[cell.name])
     row.update(scenario=cell.scenario, controller=cell.controller, run=cell.name)
+    row.update(member=cell.member)
     if record is None:
         row.update({k: math.nan for k in METRIC_COLUMNS if k not in row})
         row.update(status=cell.status if cell.status != "pending" else "failed")
@@ -156,10 +159,53 @@ def _worst(vals: list[float]) -> float:
     return math.nan if any(math.isnan(v) for v in vals) else max(vals)
 
 
-def configurations(sweep: Sweep, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """One row per (controller, combination of swept values), judged by its worst scenario."""
+#: the numeric columns an ensemble's members are reduced over (by their median)
+_MEMBER_MEDIAN = (
+    "closed_loop_cost",
+    "gap_rel_median",
+    "gap_rel_p99",
+    "time_p99_s",
+    "steer_rate_peak_cmd",
+)
+
+
+def member_medians(sweep: Sweep, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per (controller, combination, scenario) from the rows of its ensemble members
+    (docs/ensembles.md): the median over the members of each number a configuration is judged
+    on; diverged if a member diverged, a success if every member succeeded, failed if one
+    failed.  Rows without ensembles come back as they are."""
     groups: dict[tuple, list[dict[str, Any]]] = {}
     for r in rows:
+        groups.setdefault((r["controller"], r["scenario"], *(r[k] for k in sweep.axes)), []).append(
+            r
+        )
+    out = []
+    for rs in groups.values():
+        if len(rs) == 1:
+            out.append(rs[0])
+            continue
+        agg = dict(rs[0])
+        agg.update(
+            status="ok" if all(r["status"] == "ok" for r in rs) else "failed",
+            diverged=any(r["diverged"] is True for r in rs),
+            diverged_steps=sum(
+                0 if math.isnan(float(r["diverged_steps"])) else int(r["diverged_steps"])
+                for r in rs
+            ),
+            success=all(r["success"] is True for r in rs),
+        )
+        for k in _MEMBER_MEDIAN:
+            vals = [float(r[k]) for r in rs]
+            agg[k] = math.nan if any(math.isnan(v) for v in vals) else statistics.median(vals)
+        out.append(agg)
+    return out
+
+
+def configurations(sweep: Sweep, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per (controller, combination of swept values), judged by its worst scenario
+    (an ensemble's scenario by the median over its members, :func:`member_medians`)."""
+    groups: dict[tuple, list[dict[str, Any]]] = {}
+    for r in member_medians(sweep, rows):
         groups.setdefault((r["controller"], *(r[k] for k in sweep.axes)), []).append(r)
     out = []
     for key, rs in groups.items():
@@ -247,9 +293,19 @@ def _section(title: str, header: list[str], rows: list[list[Any]]) -> list[str]:
 
 def summary_text(sweep: Sweep, rows, configs, front, boundary, elapsed_s, jobs_text) -> str:
     axes = list(sweep.axes)
+    members = 1 + max((c.member for c in sweep.cells), default=0)
     lines = [
         "# mpc-bench tune",
         "",
+        *(
+            [
+                f"Ensembles of {members} members (docs/ensembles.md): each scenario of a "
+                "configuration is judged by the median over its members.",
+                "",
+            ]
+            if members > 1
+            else []
+        ),
         "Swept: " + "; ".join(f"{k} = {_values_text(vs)}" for k, vs in sweep.axes.items()) + ".",
         f"Scenarios: {', '.join(sweep.scenarios)}; controller(s): {', '.join(sweep.controllers)}; "
         f"fixed: {', '.join(f'{k}={fmt_value(v)}' for k, v in sweep.fixed.items())}.",
@@ -359,7 +415,7 @@ def write_outputs(sweep: Sweep, out: Path, elapsed_s: float, jobs_text: str):
     front = pareto_front(configs)
     boundary = divergence_boundary(sweep, configs)
     fig_dir = out / "figures"
-    paths += plot_heatmaps(sweep, rows, configs, fig_dir)
+    paths += plot_heatmaps(sweep, member_medians(sweep, rows), configs, fig_dir)
     paths.append(plot_pareto(sweep, configs, front, fig_dir))
     text = summary_text(sweep, rows, configs, front, boundary, elapsed_s, jobs_text)
     paths.append(atomic_write_text(out / "summary.md", text))

@@ -218,3 +218,53 @@ def test_run_records_name_the_member_and_the_models():
     assert (s["member"], s["members"], s["perturb"], s["seed"]) == (2, 3, "initial+delay", 4)
     # the record keeps the nominal scenario: the draws are named by the settings
     assert tuple(out.record.scenario_def["initial"].values()) == sc.initial
+
+
+# ---------------------------------------------------------------- the commands' --members
+def test_bench_members_write_every_member_and_the_distributions(scenario, tmp_path, capsys):
+    import csv
+
+    from mpc_bench.cli import main
+
+    out = tmp_path / "out"
+    argv = ["bench", "--scenarios", scenario, "--controllers", "pmp,pf", "--out", str(out),
+            "--no-progress", "--gap-every", "0", "--jobs", "1", "--backends", "numpy",
+            "--members", "3"]  # fmt: skip
+    assert main(argv) == 0
+    capsys.readouterr()
+    with (out / "results.csv").open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert {r["member"] for r in rows} == {"0", "1", "2"}
+    assert (out / "runs" / "tiny__pmp__m002" / "run.json").is_file()
+    with (out / "ensemble.csv").open(newline="") as f:
+        ens = list(csv.DictReader(f))
+    peak = {r["controller"]: r for r in ens if r["metric"] == "steer_rate_peak_cmd"}
+    assert set(peak) == {"pmp", "pf"} and all(r["members"] == "3" for r in peak.values())
+    assert float(peak["pf"]["min"]) <= float(peak["pf"]["median"]) <= float(peak["pf"]["max"])
+    report = (out / "report.md").read_text()
+    assert "## Ensemble: tiny" in report
+    # a resumed ensemble runs nothing again
+    assert main([*argv, "--resume"]) == 0
+    assert "(0 to run, 6 resumed)" in capsys.readouterr().err
+
+
+def test_members_must_be_positive(scenario, capsys):
+    from mpc_bench.cli import main
+
+    assert main(["run", "--scenario", scenario, "--controller", "pf", "--members", "0"]) == 2
+    assert "--members 0" in capsys.readouterr().err
+
+
+def test_tune_members_judge_each_scenario_by_the_median(scenario, tmp_path, capsys):
+    import csv
+
+    from mpc_bench.cli import main
+
+    out = tmp_path / "tune"
+    argv = ["tune", "--K", "0.065", "--N", "8", "--iterations", "5", "--scenario", scenario,
+            "--members", "3", "--out", str(out), "--jobs", "1", "--no-progress"]  # fmt: skip
+    assert main(argv) == 0
+    with (out / "tune.csv").open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert sorted(r["member"] for r in rows) == ["0", "1", "2"]
+    assert "Ensembles of 3 members" in (out / "summary.md").read_text()

@@ -8,7 +8,9 @@ from pathlib import Path
 from ..errors import ConfigError
 from .common import (
     add_executor_arguments,
+    add_members_argument,
     add_set_argument,
+    check_members,
     make_executor,
     names,
     progress_bar,
@@ -50,6 +52,7 @@ def add_arguments(p) -> None:
         help=f"reference optimum on every k-th step, 0 = off (default {TUNE_GAP_EVERY})",
     )
     add_executor_arguments(p)
+    add_members_argument(p)
     p.add_argument("--out", default="results/tune", help="output folder (default results/tune)")
     p.add_argument("--resume", action="store_true", help="skip cells whose run.json exists")
     p.add_argument(
@@ -90,6 +93,7 @@ def spec_from_args(args):
         scenarios=tuple(select_scenarios(scen)),
         controllers=tuple(select_controllers(names(args.controller))),
         fixed=fixed,
+        members=check_members(args.members),
     )
 
 
