@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 # Timing runs pin BLAS/OpenMP to one thread so that cells do not fight over the two cores.
 THREADS := OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 VECLIB_MAXIMUM_THREADS=1 NUMEXPR_NUM_THREADS=1
 
-.PHONY: install test test-fast bench bench-limits regress tune figures microbench lint format clean
+.PHONY: install test test-fast bench bench-limits bench-ensemble regress tune figures microbench lint format clean
 
 install: $(STAMP)
 
@@ -35,6 +35,18 @@ bench-limits: $(STAMP)
 	$(THREADS) $(BIN)/mpc-bench bench --out results/limits --scenarios $(LIMITS_SCENARIOS) \
 	  --controllers pmp,ipopt,fatrop,sqp,sqp-rti,pf --backends numpy --gap-every 10 \
 	  --config default --config limits --config limits-nopot --set step=gbb
+
+# Ensembles (README, "Ensembles"): the paper scenarios as 16 seeded members under perturb=initial,
+# every controller and tier but the -jit twins (the same numbers as their plain controllers),
+# then pmp with the gbb rule, then the claims over 16 members.
+ENSEMBLE := --scenarios paper --members 16 --jobs 2 --no-progress
+bench-ensemble: $(STAMP)
+	$(THREADS) $(BIN)/mpc-bench bench $(ENSEMBLE) --controllers pmp,ipopt,fatrop,sqp,sqp-rti,pf \
+	  --out results/ensemble
+	$(THREADS) $(BIN)/mpc-bench bench $(ENSEMBLE) --controllers pmp --set step=gbb \
+	  --out results/ensemble-gbb
+	$(THREADS) $(BIN)/mpc-bench claims --scenarios fig4_four_targets,fig5_singular_passes \
+	  --members 16 --jobs 2 --no-progress --out results/claims_ensemble.md
 
 regress: $(STAMP)
 	$(THREADS) $(BIN)/mpc-bench regress

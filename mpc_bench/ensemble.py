@@ -106,11 +106,17 @@ def verdict(k: int, n: int) -> str:
 
 
 def intervals_overlap(a: tuple[int, int], b: tuple[int, int]) -> bool:
-    """Whether two k/M counts agree: each one's share lies in the other's Wilson interval."""
-    (ka, na), (kb, nb) = a, b
-    lo_a, hi_a = wilson_interval(ka, na)
-    lo_b, hi_b = wilson_interval(kb, nb)
-    return lo_a <= kb / nb <= hi_a and lo_b <= ka / na <= hi_b
+    """Whether two counts k/M share part of their 95 % Wilson intervals."""
+    lo_a, hi_a = wilson_interval(*a)
+    lo_b, hi_b = wilson_interval(*b)
+    return lo_a <= hi_b and lo_b <= hi_a
+
+
+def verdicts_agree(a: tuple[int, int], b: tuple[int, int]) -> bool:
+    """Whether two ensembles' verdicts on one claim agree: the same word (yes, no, mixed,
+    whatever the counts of a mixed one) or overlapping Wilson intervals of k/M."""
+    word = lambda kn: verdict(*kn).split(" ")[0]  # noqa: E731
+    return word(a) == word(b) or intervals_overlap(a, b)
 
 
 def fixed_step_sensitive(controller: str, settings: dict[str, Any]) -> bool:

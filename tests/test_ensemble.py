@@ -19,6 +19,7 @@ from mpc_bench.ensemble import (
     intervals_overlap,
     rounding_sensitive,
     verdict,
+    verdicts_agree,
     wilson_interval,
 )
 from mpc_bench.errors import ConfigError
@@ -47,6 +48,8 @@ def test_wilson_interval_against_the_closed_form():
     with pytest.raises(ValueError):
         wilson_interval(3, 2)
     assert intervals_overlap((15, 16), (14, 16)) and not intervals_overlap((16, 16), (2, 16))
+    assert verdicts_agree((1, 4), (0, 4)) and verdicts_agree((16, 16), (16, 16))
+    assert verdicts_agree((7, 16), (9, 16)) and not verdicts_agree((16, 16), (0, 16))
 
 
 def test_over_members_counts_each_claim():
@@ -268,3 +271,84 @@ def test_tune_members_judge_each_scenario_by_the_median(scenario, tmp_path, caps
         rows = list(csv.DictReader(f))
     assert sorted(r["member"] for r in rows) == ["0", "1", "2"]
     assert "Ensembles of 3 members" in (out / "summary.md").read_text()
+
+
+_C_PROBE = """
+import json
+import numpy as np
+from mpc_bench.controllers import build_controller
+from mpc_bench.robot import load_undercarriage
+from mpc_bench.settings import resolve
+rng = np.random.default_rng(3)
+out = {}
+for name in ("pmp", "sqp"):
+    c = build_controller(name, resolve({"backend": "c"}), load_undercarriage("cob3"))
+    c.reset()
+    plans = []
+    for _ in range(20):
+        x0 = [rng.uniform(-3, 3), rng.uniform(-1.2, 1.2), rng.normal(0, 1), rng.normal(0, 1)]
+        r = c.step(np.array(x0), (rng.uniform(-3, 3), rng.uniform(-1.2, 1.2)))
+        plans.append([float(v).hex() for v in np.ravel(r.U)] + [float(r.cost).hex()])
+    out[name] = plans
+print(json.dumps(out))
+"""
+
+
+@pytest.mark.slow
+def test_compiled_tier_gives_the_same_bits_with_and_without_march_native(tmp_path):
+    """The kernels are built with -ffp-contract=off, so -march=native (AVX encodings) changes
+    no rounding: the plans of pmp [c] and sqp [c] from 20 random states are bit for bit the same
+    built natively and portably (MPC_BENCH_NATIVE=0, its own cache entries)."""
+    from mpc_bench.codegen import compiler_status
+
+    if not compiler_status()[0]:
+        pytest.skip("no usable C compiler")
+    runs = []
+    for native in ("1", "0"):
+        env = {**os.environ, "MPC_BENCH_NATIVE": native, "XDG_CACHE_HOME": str(tmp_path)}
+        done = subprocess.run(
+            [sys.executable, "-c", _C_PROBE], env=env, capture_output=True, text=True, check=True
+        )
+        runs.append(json.loads(done.stdout.strip().splitlines()[-1]))
+    assert runs[0] == runs[1]
+    # both builds happened: each kernel once with and once without the flag, other binaries
+    metas = [json.loads(p.read_text()) for p in tmp_path.rglob("*.json")]
+    native = [m for m in metas if "-march=native" in str(m["toolchain"])]
+    assert len(native) == len(metas) - len(native) >= 2
+    assert len({m["library_sha256"] for m in metas}) == len(metas)
+
+
+_CLAIMS_PROBE = """
+import json
+from mpc_bench.bench import select_scenarios
+from mpc_bench.claims import PF_VARIANTS, claims_cells, over_members, run_claims, step_verdicts
+from mpc_bench.executor import LocalExecutor
+scen = select_scenarios(["fig5_singular_passes"])
+rows, per_member, _ = run_claims(scen, LocalExecutor(1, in_process=True), None, 4)
+sets = [step_verdicts(m) for m in per_member]
+out = [[v["claim"], v["k"], v["n"], v["word"]]
+       for pf, _ in PF_VARIANTS for v in over_members([s[pf] for s in sets])]
+print(json.dumps(out))
+"""
+
+
+@pytest.mark.slow
+def test_claims_verdicts_agree_under_another_blas_kernel():
+    """The claims over 4 members on fig5 under the CPU's own kernels and under OpenBLAS
+    Sandybridge: every claim gives the same word, or k/M values inside each other's Wilson
+    intervals (docs/ensembles.md)."""
+    runs = []
+    for ct in (None, "Sandybridge"):
+        env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
+        env.pop("OPENBLAS_CORETYPE", None)
+        if ct:
+            env["OPENBLAS_CORETYPE"] = ct
+        done = subprocess.run(
+            [sys.executable, "-c", _CLAIMS_PROBE], env=env, capture_output=True, text=True,
+            check=True,
+        )  # fmt: skip
+        runs.append(json.loads(done.stdout.strip().splitlines()[-1]))
+    a, b = runs
+    assert [r[0] for r in a] == [r[0] for r in b] and len(a) >= 8
+    for (claim, ka, na, _), (_, kb, nb, _) in zip(a, b, strict=True):
+        assert verdicts_agree((ka, na), (kb, nb)), claim

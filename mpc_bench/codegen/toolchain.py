@@ -22,9 +22,10 @@ Flags, and why (none of them changes a floating-point result of the generated co
   otherwise fuse by default).
 
 ``-march=native`` is added when the compiler accepts it (about 15 % faster here: AVX encodings,
-an instruction for ``ceil``).  The trade-off is portability: such a library may use instructions
-another CPU lacks and crash it with an illegal instruction, e.g. when the cache sits in a home
-directory shared by machines of different CPUs.  So with it the cache key also names the CPU
+an instruction for ``ceil``; ``MPC_BENCH_NATIVE=0`` leaves it out).  The trade-off is
+portability: such a library may use instructions another CPU lacks and crash it with an
+illegal instruction, e.g. when the cache sits in a home directory shared by machines of
+different CPUs.  So with it the cache key also names the CPU
 (:func:`cpu_identity`): a library is only ever loaded on the CPU model and feature set it was
 built for, and another CPU builds its own.
 """
@@ -55,6 +56,9 @@ FLAGS: tuple[str, ...] = (
 )
 #: added to :data:`FLAGS` when the compiler accepts them (module docstring)
 NATIVE_FLAGS: tuple[str, ...] = ("-march=native",)
+#: ``MPC_BENCH_NATIVE=0`` builds without :data:`NATIVE_FLAGS`: portable libraries (a cache
+#: shared by machines of different CPUs), and the check that the flag changes no result
+NATIVE_ENV = "MPC_BENCH_NATIVE"
 #: libraries linked after the source (sqrt, ceil)
 LIBS: tuple[str, ...] = ("-lm",)
 INSTALL_HINT = "install a C compiler, e.g. apt-get install gcc"
@@ -101,7 +105,7 @@ def find_toolchain() -> tuple[Toolchain | None, str]:
         cc = os.environ.get("CC", "").strip()
         missing = f"C compiler {cc!r} (from CC) not found" if cc else "no C compiler (cc) on PATH"
         return None, f"{missing}; {INSTALL_HINT}"
-    return _probe(cmd)
+    return _probe(cmd, os.environ.get(NATIVE_ENV, "1").strip() != "0")
 
 
 def compiler_status() -> tuple[bool, str]:
@@ -146,8 +150,9 @@ def cpu_identity() -> str:
 
 
 @functools.lru_cache(maxsize=8)
-def _probe(cmd: tuple[str, ...]) -> tuple[Toolchain | None, str]:
-    """Compile and link a one-line shared library, with :data:`NATIVE_FLAGS` if accepted.
+def _probe(cmd: tuple[str, ...], native_ok: bool = True) -> tuple[Toolchain | None, str]:
+    """Compile and link a one-line shared library, with :data:`NATIVE_FLAGS` if accepted
+    (and not switched off: ``native_ok`` False, from ``MPC_BENCH_NATIVE=0``).
 
     Runs in a private temporary directory (mkdtemp: a fresh name, mode 0700) that is removed
     afterwards; nothing from it is ever loaded.
@@ -157,7 +162,7 @@ def _probe(cmd: tuple[str, ...]) -> tuple[Toolchain | None, str]:
         with open(src, "w") as fh:
             fh.write(_PROBE_SOURCE)
         native = Toolchain(cmd, FLAGS + NATIVE_FLAGS, cpu_identity())
-        if run_compiler(native.command(src, out)) is None:
+        if native_ok and run_compiler(native.command(src, out)) is None:
             return native, ""
         portable = Toolchain(cmd, FLAGS, "")
         error = run_compiler(portable.command(src, out))
