@@ -251,11 +251,25 @@ def test_bench_members_write_every_member_and_the_distributions(scenario, tmp_pa
     assert "(0 to run, 6 resumed)" in capsys.readouterr().err
 
 
-def test_members_must_be_positive(scenario, capsys):
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [
+        (["run", "--controller", "pf", "--members", "0"], "--members 0"),
+        (["bench", "--controllers", "pf", "--members", "-1", "--out", "OUT"], "--members -1"),
+        (["claims", "--members", "0"], "--members 0"),
+        (["tune", "--K", "0.065", "--members", "0", "--out", "OUT"], "--members 0"),
+        (["run", "--controller", "pf", "--set", "perturb=inital"], "unknown model 'inital'"),
+        (["run", "--controller", "pf", "--set", "member=2"], "member = 2 must be < members"),
+    ],
+)
+def test_ensemble_mistakes_are_one_line_exit_2(scenario, tmp_path, capsys, argv, says):
     from mpc_bench.cli import main
 
-    assert main(["run", "--scenario", scenario, "--controller", "pf", "--members", "0"]) == 2
-    assert "--members 0" in capsys.readouterr().err
+    argv = [str(tmp_path / "out") if a == "OUT" else a for a in argv]
+    where = ["--scenario" if argv[0] in ("run", "tune") else "--scenarios", scenario]
+    assert main([*argv, *where]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert says in line
 
 
 def test_tune_members_judge_each_scenario_by_the_median(scenario, tmp_path, capsys):

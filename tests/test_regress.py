@@ -39,6 +39,21 @@ from mpc_bench.regress import (
 needs_cc = pytest.mark.skipif(not compiler_status()[0], reason="no usable C compiler")
 
 
+#: a baseline entry for the rule tests (no measurement behind it)
+ENTRY = BaselineEntry(
+    norm_time_median=1.0,
+    step_cpu_s=1e-3,
+    step_cpu_runs_s=(1e-3,),
+    step_median_s=1e-3,
+    calibration_median_s=1e-3,
+    timed_steps=500,
+    iterations=10,
+    closed_loop_cost=100.0,
+    reach_times_s=(0.5, None),
+    success=True,
+)
+
+
 def gate(*argv: str) -> int:
     """`mpc-bench regress ARGV` measured in this process (``--processes 1``): the tests check
     the gate's logic; tests/test_regress.py::test_update_writes_every_figure runs two
@@ -112,17 +127,8 @@ def test_changed_deterministic_figure_of_a_well_posed_entry_fails():
     """A well-posed entry (no band) is compared to RTOL: a 1e-4 change fails."""
     from mpc_bench.regress import figure_problems
 
-    base = BaselineEntry(
-        norm_time_median=1.0,
-        step_cpu_s=1e-3,
-        step_cpu_runs_s=(1e-3,),
-        step_median_s=1e-3,
-        calibration_median_s=1e-3,
-        timed_steps=10,
-        iterations=100,
-        closed_loop_cost=1000.0,
-        reach_times_s=(1.0, None),
-        success=True,
+    base = dataclasses.replace(
+        ENTRY, iterations=100, closed_loop_cost=1000.0, reach_times_s=(1.0, None)
     )
     assert figure_problems(base, base) == []
     moved = dataclasses.replace(base, closed_loop_cost=1000.1)
@@ -149,18 +155,7 @@ def test_unknown_controller_is_one_line_exit_2(baseline, capsys):
 
 
 def test_compare_entry_rules():
-    base = BaselineEntry(
-        norm_time_median=1.0,
-        step_cpu_s=1e-3,
-        step_cpu_runs_s=(1e-3,),
-        step_median_s=1e-3,
-        calibration_median_s=1e-3,
-        timed_steps=500,
-        iterations=10,
-        closed_loop_cost=100.0,
-        reach_times_s=(0.5, None),
-        success=True,
-    )
+    base = ENTRY
 
     def dict_(**kw):
         return dataclasses.replace(base, **kw)
