@@ -235,3 +235,49 @@ def ensemble_claims_markdown(cells: Sequence[Cell]) -> str:
         body,
         f"Ensemble verdicts: against pf, over {len(lists)} members",
     )
+
+
+#: the two closed-loop numbers of the ensemble figure: (metric, axis label, reference line)
+FIGURE_METRICS = (
+    ("steer_rate_peak_cmd", "peak commanded steering rate [rad/s]", 10.0),
+    ("r_min", "r_min (distance to the singular points)", None),
+)
+
+
+def write_ensemble_figure(out, cells: Sequence[Cell]):
+    """``figures/bench/ensemble.png``: per scenario (columns) and metric (rows), every
+    member's value per controller as a dot, member 0 as a ring, so that a spread is seen
+    (path relative to ``out``; None without ensembles)."""
+    from pathlib import Path
+
+    from .figures import new_figure, save_figure
+
+    groups: dict[tuple[str, str], list[tuple[int, RunMetrics]]] = {}
+    for c in cells:
+        if c.status in ("ok", "resumed") and c.record is not None:
+            groups.setdefault((c.scenario, label(c)), []).append((c.member, c.record.metrics))
+    if not any(len(v) > 1 for v in groups.values()):
+        return None
+    scenarios = list(dict.fromkeys(s for s, _ in groups))
+    labels = list(dict.fromkeys(lab for _, lab in groups))
+    fig = new_figure(figsize=(1.2 + 0.55 * len(labels) * len(scenarios), 7.0), layout="tight")
+    axes = fig.subplots(len(FIGURE_METRICS), len(scenarios), squeeze=False)
+    for row, (metric, ylabel, line) in enumerate(FIGURE_METRICS):
+        get = _flat_value(metric)
+        for col, sc in enumerate(scenarios):
+            ax = axes[row][col]
+            for x, lab in enumerate(labels):
+                members = groups.get((sc, lab), [])
+                ys = [get(m) for _, m in members]
+                jitter = [x + 0.25 * ((i * 0.618) % 1.0 - 0.5) for i in range(len(ys))]
+                ax.scatter(jitter, ys, s=9, alpha=0.6, color="tab:blue")
+                ys0 = [get(m) for k, m in members if k == 0]
+                ax.scatter([x] * len(ys0), ys0, s=40, facecolors="none", edgecolors="tab:red")
+            if line is not None:
+                ax.axhline(line, color="tab:red", lw=0.8, ls="--")
+            ax.set_xticks(range(len(labels)), labels, rotation=40, ha="right", fontsize=8)
+            ax.set_title(sc, fontsize=9)
+            ax.set_ylabel(ylabel, fontsize=8)
+            ax.grid(True, axis="y", alpha=0.3)
+    path = save_figure(fig, Path(out) / "figures" / "bench" / "ensemble.png", dpi=100)
+    return path.relative_to(out)

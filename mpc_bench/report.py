@@ -25,6 +25,7 @@ from .ensemble_report import (
     ensemble_csv_rows,
     ensemble_markdown,
     ensemble_rows,
+    write_ensemble_figure,
 )
 from .executor import Cell
 from .records import RunMetrics, metric_fields
@@ -640,6 +641,13 @@ def write_all(
         every = ensemble_csv_rows(ensemble_rows(cells, every=True))
         paths.append(io.atomic_write_csv(store.out / "ensemble.csv", ENSEMBLE_HEADER, every))
         md = md.rstrip("\n") + "\n\n" + ensemble_markdown(ens)
+        figure = write_ensemble_figure(store.out, cells)
+        if figure is not None:
+            paths.append(store.out / figure)
+            md += (
+                f"\n![ensemble]({figure})\n\nEvery member's peak commanded steering rate and "
+                "r_min (dots; member 0 ringed; the module limit dashed).\n"
+            )
         verdicts = ensemble_claims_markdown(cells)
         if verdicts:
             md = md.rstrip("\n") + "\n\n" + verdicts

@@ -246,6 +246,8 @@ def test_bench_members_write_every_member_and_the_distributions(scenario, tmp_pa
     assert float(peak["pf"]["min"]) <= float(peak["pf"]["median"]) <= float(peak["pf"]["max"])
     report = (out / "report.md").read_text()
     assert "## Ensemble: tiny" in report
+    png = out / "figures" / "bench" / "ensemble.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and "(figures/bench/ensemble.png)" in report
     # a resumed ensemble runs nothing again
     assert main([*argv, "--resume"]) == 0
     assert "(0 to run, 6 resumed)" in capsys.readouterr().err
