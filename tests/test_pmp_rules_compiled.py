@@ -7,7 +7,10 @@ max(1, ‖U‖∞) with A = Π_i max(1, ‖I − α_i∇²J(U_i)‖₂) over the
 α_i they were left with (U_{i+1} = U_i − α_i∇J(U_i); the first-order growth of a difference made
 at the first iteration; nesterov's momentum step y = x⁺ + β(x⁺ − x) adds at most a factor
 1 + 2β ≤ 3 per step).  The evaluation counts (gradient and cost-only) and the accepted steps
-must be equal exactly: the rules take the same branches.
+are equal where the rules take the same branches; a branch decided by comparing two costs
+equal to rounding can go the other way under another CPU's BLAS kernels (armijo on fig5 under
+OpenBLAS Sandybridge: 17 against 18 cost evaluations on one step), and is then accepted on
+equal costs, as below.
 
 A third case is new with the rules: near convergence the costs the rules compare (bb's and
 every rule's best point, the adaptive parabola through three costs) differ by a few ulp of J,
@@ -39,6 +42,11 @@ pytestmark = pytest.mark.skipif(not compiler_status()[0], reason="no usable C co
 
 #: relative agreement of the plans' costs on a step decided at the rounding floor of J
 FLOOR_RTOL = 1e-13
+#: the same on a step whose branch (a count) went the other way at a comparison of two costs
+#: equal to rounding: the two paths take other trial steps, each accepted by the rule, so
+#: their plans agree less closely.  Measured: armijo, fig5, OpenBLAS Sandybridge, one step of
+#: 800, 4.2e-12 relative (17 against 18 cost evaluations)
+BRANCH_RTOL = 1e-9
 
 RULES = ("bb", "gbb", "armijo", "adaptive", "nesterov")
 
@@ -79,10 +87,22 @@ def check_step(n, rule_before, x0, xd, warm, rn, rc) -> tuple[float, float]:
     Returns (relative difference, A): A = 1 where the plain bound holds, 0 on a step decided at
     the rounding floor of J."""
     assert rc.status == rn.status
-    assert rc.iterations == rn.iterations
-    assert rc.info["evaluations"] == rn.info["evaluations"]
-    assert rc.info["cost_evaluations"] == rn.info["cost_evaluations"]
     err = float(np.abs(rc.U - rn.U).max()) / max(1.0, float(np.abs(rn.U).max()))
+    counts = (
+        ("iterations", rc.iterations, rn.iterations),
+        *((k, rc.info[k], rn.info[k]) for k in ("evaluations", "cost_evaluations")),
+    )
+    if any(a != b for _, a, b in counts):
+        # a comparison of two costs equal to rounding (a line search's decrease test, the
+        # stop at the floor) went the other way: numpy's J is summed by the BLAS kernels the
+        # CPU picks, so on another kernel the branch can differ there.  Equally good plans.
+        # The two paths then end at plans of costs as good as each other to BRANCH_RTOL
+        J_n, J_c = n.smoothed_cost(x0, xd, rn.U), n.smoothed_cost(x0, xd, rc.U)
+        assert abs(J_c - J_n) <= BRANCH_RTOL * max(1.0, abs(J_n)), (
+            f"counts {counts} differ and costs {J_n!r} (numpy) vs {J_c!r} (c) differ by more "
+            f"than {BRANCH_RTOL:g} relative"
+        )
+        return err, 0.0
     if err <= PLAN_RTOL:
         return err, 1.0
     U_again, A = amplification(n, rule_before, x0, xd, warm)

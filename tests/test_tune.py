@@ -86,7 +86,7 @@ def test_one_column_per_swept_setting_named_as_the_setting(scenario, tmp_path):
     sw = _sweep(args)
     header = tune.table_header(sw)
     assert header[:2] == ["K", "mu"]
-    assert header[2:5] == ["scenario", "controller", "status"]
+    assert header[2:6] == ["scenario", "controller", "member", "status"]
     assert {"gap_rel_median", "time_p99_s", "steer_rate_peak_cmd", "reach_times"} <= set(header)
     assert len(sw.cells) == 4
     names = {c.name for c in sw.cells}

@@ -85,10 +85,10 @@ NOTEBOOKS = {
             "from IPython.display import Markdown\n\n"
             "from mpc_bench.executor import LocalExecutor\n\n"
             "names = ('fig4_four_targets', 'fig5_singular_passes')\n"
-            "rows, metrics, _ = claims.run_claims([(n, scenario(n)) for n in names], "
-            "LocalExecutor(1))\n"
-            "verdicts = {label: claims.verdicts(metrics, label) for label, _ in "
-            "claims.PF_VARIANTS}\ndisplay(Markdown(claims.markdown(rows, verdicts)))",
+            "# members=16 judges every claim over an ensemble (docs/ensembles.md)\n"
+            "rows, per_member, _ = claims.run_claims([(n, scenario(n)) for n in names], "
+            "LocalExecutor(1), members=1)\n"
+            "display(Markdown(claims.claims_text(rows, per_member)))",
         ),
     ],
     "03_solver_comparison.ipynb": [
