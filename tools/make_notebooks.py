@@ -86,8 +86,8 @@ NOTEBOOKS = {
             "from mpc_bench.executor import LocalExecutor\n\n"
             "names = ('fig4_four_targets', 'fig5_singular_passes')\n"
             "# members=16 judges every claim over an ensemble (docs/ensembles.md)\n"
-            "rows, per_member, _ = claims.run_claims([(n, scenario(n)) for n in names], "
-            "LocalExecutor(1), members=1)\n"
+            "runs = [(n, scenario(n)) for n in names]\n"
+            "rows, per_member, _ = claims.run_claims(runs, LocalExecutor(1), members=1)\n"
             "display(Markdown(claims.claims_text(rows, per_member)))",
         ),
     ],
