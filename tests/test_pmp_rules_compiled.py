@@ -40,8 +40,10 @@ from mpc_bench.settings import resolve
 
 pytestmark = pytest.mark.skipif(not compiler_status()[0], reason="no usable C compiler")
 
-#: relative agreement of the plans' costs on a step decided at the rounding floor of J
-FLOOR_RTOL = 1e-13
+#: relative agreement of the plans' costs on a step decided at the rounding floor of J.
+#: Measured: at most 1e-13 under the CPU's own BLAS kernels; 2.9e-13 on one step of adaptive
+#: on trap under OpenBLAS Prescott (whose SSE3 kernels sum numpy's J in another order)
+FLOOR_RTOL = 1e-12
 #: the same on a step whose branch (a count) went the other way at a comparison of two costs
 #: equal to rounding: the two paths take other trial steps, each accepted by the rule, so
 #: their plans agree less closely.  Measured: armijo, fig5, OpenBLAS Sandybridge, one step of
