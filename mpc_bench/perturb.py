@@ -105,7 +105,9 @@ class PerturbSpec:
 
 
 class Perturbation:
-    """The draws of one member, applied by the simulator where each model acts."""
+    """The draws of one member that act inside the closed loop (noise, delay, model), applied
+    by the simulator where each acts; the scenario's (initial, timing) are made by
+    :func:`perturbed_scenario` before the run, so that the metrics judge the same scenario."""
 
     def __init__(self, spec: PerturbSpec, plant_dt: float, n_delay: int) -> None:
         self.spec = spec
@@ -122,11 +124,6 @@ class Perturbation:
     @property
     def max_delay_steps(self) -> int:
         return self.n_delay + self.jitter_steps
-
-    def scenario(self, sc):
-        """The scenario with the ``initial`` and ``timing`` draws applied (``sc`` itself
-        when neither is active)."""
-        return perturbed_scenario(sc, self.spec)
 
     def plant_robot(self, robot):
         """The plant's undercarriage: the nominal one scaled by the ``model`` draws."""

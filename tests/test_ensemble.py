@@ -193,10 +193,19 @@ print(json.dumps(out))
 """
 
 
+#: numpy's own SIMD dispatch switched off (its loops then run the baseline x86-64-v2 code):
+#: the other half of what a CPU picks
+NUMPY_PLAIN = "numpy-baseline"
+
+
 def _probe(coretype: str | None) -> dict:
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
     env.pop("OPENBLAS_CORETYPE", None)
-    if coretype:
+    if coretype == NUMPY_PLAIN:  # every group this numpy build dispatches to
+        from numpy._core._multiarray_umath import __cpu_dispatch__
+
+        env["NPY_DISABLE_CPU_FEATURES"] = " ".join(__cpu_dispatch__)
+    elif coretype:
         env["OPENBLAS_CORETYPE"] = coretype
     done = subprocess.run(
         [sys.executable, "-c", _PROBE], env=env, capture_output=True, text=True, check=True
@@ -206,10 +215,11 @@ def _probe(coretype: str | None) -> dict:
 
 @pytest.mark.slow
 def test_well_posed_results_hold_under_other_blas_kernels():
-    """The well-posed cells give the same figures under every OpenBLAS core type (measured:
-    costs within 1e-8 relative); fixed-step pmp is one draw per kernel (measured on fig5:
-    peaks 7.9-26 rad/s), so it is reported as an ensemble and never compared exactly."""
-    runs = {ct: _probe(ct) for ct in (None, *CORETYPES)}
+    """The well-posed cells give the same figures under every OpenBLAS core type and with
+    numpy's SIMD dispatch off (measured: costs within 1e-8 relative); fixed-step pmp is one
+    draw per kernel (measured on fig5: peaks 7.9-26 rad/s), so it is reported as an ensemble
+    and never compared exactly."""
+    runs = {ct: _probe(ct) for ct in (None, *CORETYPES, NUMPY_PLAIN)}
     ref = runs[None]
     for ct, got in runs.items():
         for label in ("ipopt", "pmp-gbb", "pf"):
