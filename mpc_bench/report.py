@@ -161,11 +161,13 @@ def report_markdown(
     interrupted: bool,
     figures: Sequence[Path],
     executor: str = "",
+    members: int = 1,
 ) -> str:
     env = io.environment()
     n_ok = sum(c.status in ("ok", "resumed") for c in cells)
     n_fail = sum(c.status == "failed" for c in cells)
     n_cancel = sum(c.status == "cancelled" for c in cells)
+    n_resumed = sum(c.status == "resumed" for c in cells)
     meta = [
         ["date", env["date"]],
         ["CPU", f"{env['cpu']} ({env['cores']} cores)"],
@@ -174,8 +176,18 @@ def report_markdown(
         ["python", env["python"]],
         ["threads", ", ".join(f"{k}={v}" for k, v in env["threads_env"].items())],
         ["cells", f"{len(cells)}: {n_ok} finished, {n_fail} failed, {n_cancel} cancelled"],
+        *(
+            [["ensemble", f"{members} members of each cell: {len(cells) * members} runs"]]
+            if members > 1
+            else []
+        ),
         ["executor", executor or "-"],
-        ["bench wall time", f"{elapsed_s:.1f} s" + (" (interrupted)" if interrupted else "")],
+        [
+            "bench wall time",
+            f"{elapsed_s:.1f} s"
+            + (" (interrupted)" if interrupted else "")
+            + (f" ({n_resumed} cells resumed from an earlier run)" if n_resumed else ""),
+        ],
     ]
     parts = ["# mpc-bench report\n", tables.markdown(["item", "value"], meta, "Environment")]
     pk = [[p, v or "not installed"] for p, v in env["packages"].items()]
@@ -635,6 +647,7 @@ def write_all(
         interrupted=interrupted,
         figures=figures,
         executor=executor,
+        members=1 + max((c.member for c in cells), default=0),
     )
     ens = ensemble_rows(cells)
     if ens:
