@@ -32,7 +32,9 @@ compiled tier (:data:`COMPILED`) also ``name[c]`` (``backend=c``) where a C comp
    controller (README, "Regression gate", has the measured catch and false-alarm rates).  The
    controllers' speed ratios are a property of the CPU, so the check is made only against a
    baseline measured on the same CPU model and core count (:func:`same_machine`); on another,
-   the calibrated check alone decides.
+   the calibrated check alone decides.  The calibrated check in turn is made only on the
+   baseline's BLAS kernels (:func:`same_kernels`): its unit is a numpy kernel, whose speed
+   relative to the controllers changes with ``OPENBLAS_CORETYPE``.
 
 5. the whole measurement runs in ``--processes`` (:data:`PROCESSES`) fresh processes one after
    the other (:func:`measure_processes`): what one process measures depends on where its code
@@ -816,6 +818,22 @@ def same_machine(base_env: dict[str, Any], env: dict[str, Any]) -> bool:
     return all(base_env.get(k) is not None and base_env.get(k) == env.get(k) for k in keys)
 
 
+def same_kernels(base_env: dict[str, Any], env: dict[str, Any]) -> bool:
+    """Whether a baseline was measured on the BLAS kernels this run uses: only then is the
+    calibrated check made, because its calibration unit is a numpy (BLAS) kernel whose speed
+    relative to the controllers changes with the kernels (OpenBLAS Prescott against the CPU's
+    own: fatrop's calibrated ratio 1.63 on unchanged code).
+
+    Both environments name their BLAS core type (``environment.kernels``) in baselines written
+    since it is recorded; an older baseline was measured by ``make regress``, which forces no
+    core type, so it matches a run that forces none (``OPENBLAS_CORETYPE`` unset)."""
+    bk, nk = base_env.get("kernels"), env.get("kernels")
+    nk = nk if isinstance(nk, dict) else {}
+    if isinstance(bk, dict):
+        return bk.get("blas_coretype") == nk.get("blas_coretype")
+    return not nk.get("openblas_coretype_env")
+
+
 def _kind(v: Any) -> str:
     return "null" if v is None else type(v).__name__
 
@@ -840,6 +858,8 @@ class GateResult:
     #: (index of the baseline state compared with, how many there are, calibration ratio
     #: now / then); None when nothing was compared
     state: tuple[int, int, float] | None = None
+    #: whether the calibrated check was made (the baseline's BLAS kernels are this run's)
+    calibrated: bool = True
 
     @property
     def failed(self) -> bool:
@@ -947,14 +967,18 @@ def run_gate(
     # a property of the CPU, so a baseline from another CPU is held to the calibrated check only
     same_cpu = same_machine(base.environment, env)
     rel = relative_ratios(now, entries) if same_cpu else {}
+    # the calibrated check needs the same BLAS kernels as the baseline (same_kernels)
+    calibrated = same_kernels(base.environment, env)
     problems = {}
     for n, e in now.items():
         b = entries.get(n)
         problems[n] = (
             ["no baseline entry (rebuild with `mpc-bench regress --update`)"]
             if b is None
-            else compare_entry(e, b, threshold, rel.get(n), relative_threshold)
+            else compare_entry(
+                e, b, threshold if calibrated else math.inf, rel.get(n), relative_threshold
+            )
         )
         if n in differ:
             problems[n].append("deterministic figures differ between the measuring processes")
-    return GateResult(now, entries, problems, elapsed, rel, state)
+    return GateResult(now, entries, problems, elapsed, rel, state, calibrated)

@@ -406,3 +406,16 @@ def test_cross_normalised_check_catches_one_slowed_entry(tmp_path, monkeypatch, 
     lines = {ln.split()[0]: ln for ln in out.splitlines() if ln[:1].isalpha()}
     assert "relative to the other entries" in lines["pmp"]
     assert "relative to the other entries" not in lines["pf"]
+
+
+def test_calibrated_check_needs_the_baselines_blas_kernels():
+    """The calibration unit is a BLAS kernel: its speed relative to the controllers moves with
+    the kernels, so a baseline on other kernels is not judged by it."""
+    from mpc_bench.regress import same_kernels
+
+    own = {"kernels": {"blas_coretype": "SkylakeX", "openblas_coretype_env": None}}
+    forced = {"kernels": {"blas_coretype": "Prescott", "openblas_coretype_env": "Prescott"}}
+    assert same_kernels(own, own) and not same_kernels(own, forced)
+    assert same_kernels(forced, forced)
+    # a baseline from before the kernels were recorded: measured on the CPU's own choice
+    assert same_kernels({}, own) and not same_kernels({}, forced)

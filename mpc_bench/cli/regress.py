@@ -120,10 +120,16 @@ def main(args) -> int:
     if args.update:
         print(f"\nwrote baseline {path} ({len(res.now)} controllers, {res.elapsed_s:.1f} s)")
         return 0
+    if not res.calibrated:
+        print(
+            "\nthe calibrated check was not made: the baseline was measured on other BLAS "
+            "kernels (OPENBLAS_CORETYPE or another CPU's); the deterministic figures decide"
+        )
     if not res.relative:
+        alone = "the calibrated check alone decides" if res.calibrated else "nor this one"
         print(
             "\nthe cross-normalised check was not made (a baseline from another CPU, or fewer "
-            "than 3 entries in both): the calibrated check alone decides"
+            f"than 3 entries in both): {alone}"
         )
     if res.state is not None:
         k, n_states, speed = res.state
