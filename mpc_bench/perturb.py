@@ -117,9 +117,9 @@ class Perturbation:
         self._noise_rng = spec.rng("noise") if spec.active("noise") else None
 
     @property
-    def none(self) -> bool:
-        """Nothing is perturbed (member 0, or no model): the simulator's plain path."""
-        return self.spec.member == 0 or not self.spec.models
+    def noisy(self) -> bool:
+        """Whether this member draws measurement noise (the ``noise`` model)."""
+        return self._noise_rng is not None
 
     @property
     def max_delay_steps(self) -> int:

@@ -402,7 +402,7 @@ class ClosedLoop:
             target = (float(sp.phi), float(sp.theta))
             j_meas = max(0, k * n_sub - pert.delay_steps())
             m_rho, m_phi, m_theta = meas_ring[j_meas % R]
-            if not pert.none:
+            if pert.noisy:
                 n_phi, n_theta = pert.icm_noise()
                 m_phi, m_theta = m_phi + n_phi, m_theta + n_theta
             x0 = own.copy()
@@ -448,7 +448,7 @@ class ClosedLoop:
 
             # --- wheel modules at the plant rate
             j0 = k * n_sub
-            beta_noise = None if pert.none else pert.beta_noise((n_sub, M))
+            beta_noise = pert.beta_noise((n_sub, M))  # None unless the member is noisy
             for i in range(n_sub):
                 # the servo feeds back the measured steering angle (noisy in a member)
                 beta_fb = beta if beta_noise is None else beta + beta_noise[i]
