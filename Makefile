@@ -10,10 +10,19 @@ THREADS := OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 VECLIB_MAX
 
 install: $(STAMP)
 
+# uv (from PyPI, into .venv) installs the project and its ~95 packages in about 15 s where pip
+# took 90 s on a fresh 2-core machine (it unpacks in parallel and compiles no bytecode up front);
+# it resolves the same versions from the same index.  `make INSTALLER=pip test` uses pip alone.
+INSTALLER ?= uv
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+ifeq ($(INSTALLER),pip)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e ".[dev]"
+else
+	$(BIN)/python -m pip install --quiet "uv>=0.5"
+	$(BIN)/uv pip install --quiet --python $(BIN)/python -e ".[dev]"
+endif
 	touch $(STAMP)
 
 test: $(STAMP)

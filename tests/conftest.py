@@ -1,4 +1,5 @@
-"""Shared fixtures: the cob3 robot, default settings, and a short scenario builder."""
+"""Shared fixtures: the cob3 robot, default settings, a short scenario builder, and the shadowed
+closed loop of the compiled-tier replays."""
 
 from __future__ import annotations
 
@@ -122,3 +123,28 @@ def register_controller(monkeypatch):
         monkeypatch.setitem(controllers._REGISTRY, name, (module, cls.__name__))
 
     return register
+
+
+def shadowed_closed_loop(scenario: str, controller: str, overrides: dict, shadow) -> dict:
+    """Run the numpy ``controller`` in the closed loop of ``run_cell`` (same settings, same
+    scenario) with every step's ``_solve`` replaced by ``shadow(ctrl, x0, target, xdot_d,
+    solve)``, where ``solve`` is the controller's own ``_solve`` and its result is what
+    ``shadow`` must return; the settings are returned.
+
+    This is how the compiled-tier tests check a kernel on every step of a numpy closed loop
+    from the numpy controller's own state (warm start, step-rule memory) just before that
+    step, without a second numpy pass over recorded steps (which took half of their time)."""
+    from mpc_bench.controllers import build_controller
+    from mpc_bench.jobs.cell import run_settings
+    from mpc_bench.model.robot import load_undercarriage
+    from mpc_bench.sim.loop import simulate
+    from mpc_bench.sim.scenario import load_scenario
+
+    sc = load_scenario(scenario)
+    settings = run_settings(sc, overrides, controller)
+    robot = load_undercarriage(sc.robot)
+    ctrl = build_controller(controller, settings, robot)
+    own = ctrl._solve
+    ctrl._solve = lambda x0, target, xdot_d: shadow(ctrl, x0, target, xdot_d, own)
+    simulate(sc, robot, settings, ctrl, record_plant=False, plan_every=0, keep_steps=False)
+    return settings

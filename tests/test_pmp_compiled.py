@@ -25,7 +25,7 @@ import math
 import casadi as ca
 import numpy as np
 import pytest
-from conftest import STATES, TARGETS
+from conftest import STATES, TARGETS, shadowed_closed_loop
 
 from mpc_bench.codegen import build, compiler_status
 from mpc_bench.codegen.pmp_hand import PMPHandKernel
@@ -36,7 +36,6 @@ from mpc_bench.errors import ConfigError, SolverNotFound
 from mpc_bench.jobs.cell import run_cell
 from mpc_bench.model.casadi_nlp import cost_expr
 from mpc_bench.model.problem import POLE_BAND, Problem, desired_velocity
-from mpc_bench.model.robot import load_undercarriage
 from mpc_bench.sim.scenario import list_scenarios
 from mpc_bench.sim.settings import resolve
 
@@ -272,33 +271,39 @@ def test_reset_forgets_the_warm_start(robot):
 
 # ---------------------------------------------------------------------------- replay, slow
 def replay(scenario: str) -> dict:
-    """Run numpy ``pmp`` in closed loop on ``scenario``, replay every step through the hand
-    kernel (from the recorded state and set point: ẋ_d too is its own) and through the
-    CasADi-generated step (from the recorded ẋ_d)."""
-    out = run_cell(scenario, "pmp", keep_plans=True)
-    tr, settings = out.trace, out.settings
-    robot = load_undercarriage(out.scenario.robot)
-    n = build_controller("pmp", settings, robot)
-    hand = _hand(n)
-    generated = PMPStepKernel(n.cfg, n.problem.C, n.evaluations)
+    """Run numpy ``pmp`` in closed loop on ``scenario``; on every step run the hand kernel
+    (from the step's state and set point: ẋ_d too is its own) and the CasADi-generated step
+    (from numpy's ẋ_d), both from the numpy controller's warm start just before that step."""
     worst = {
         "scenario": scenario,
-        "steps": len(tr.t),
+        "steps": 0,
         "plain_max": 0.0,
         "amplified": [],
         "errs": [],
         "generated_plain_max": 0.0,
     }
-    for k in range(len(tr.t)):
-        U_prev = tr.U[k - 1] if k else np.zeros_like(tr.U[0])
-        x0, xd = tr.x0[k], tr.xdot_d[k]
-        U_h, xd_h, Jw_h, Jf_h, diverged = hand(x0, tr.target[k, 1:], U_prev)
+    kernels: list = []  # (hand, generated), built with the controller's problem
+    numpy_step: list = []  # what numpy's _descend returned on this step
+
+    def shadow(n, x0, target, xd, solve):
+        if not kernels:
+            kernels.extend((_hand(n), PMPStepKernel(n.cfg, n.problem.C, n.evaluations)))
+            own_descend = n._descend
+
+            def descend(x0_, xd_):
+                numpy_step.append(own_descend(x0_, xd_))
+                return numpy_step[-1]
+
+            n._descend = descend
+        hand, generated = kernels
+        k = worst["steps"]
+        worst["steps"] += 1
+        U_prev = n._U
+        result = solve(x0, target, xd)
+        U_n, warm_n, Jw_n = numpy_step.pop()[:3]
+        assert result.status in ("ok", "diverged")
+        U_h, xd_h, Jw_h, Jf_h, diverged = hand(x0, target, U_prev)
         U_g, warm_g, Jw_g, Jf_g = generated(x0, xd, U_prev, n.K)
-        n._U = U_prev
-        U_n, warm_n, Jw_n = n._descend(x0, xd)[:3]
-        # the replay reproduces the recorded step exactly
-        assert tr.status[k] in ("ok", "diverged")
-        np.testing.assert_array_equal(U_n if tr.status[k] == "ok" else warm_n, tr.U[k])
         np.testing.assert_allclose(xd_h, xd, rtol=1e-15, atol=0)
         np.testing.assert_array_equal(warm_g, warm_n)
         for Jw, Jf, U_c in ((Jw_h, Jf_h, U_h if not diverged else None), (Jw_g, Jf_g, U_g)):
@@ -308,21 +313,24 @@ def replay(scenario: str) -> dict:
         err_g, A_g = check_plan(n, x0, xd, warm_n, U_g, U_n)
         if A_g == 1.0:
             worst["generated_plain_max"] = max(worst["generated_plain_max"], err_g)
-        if diverged != (tr.status[k] == "diverged"):
+        if diverged != (result.status == "diverged"):
             # rounding decided the divergence test: only where the iteration amplifies it
             A = _amplification(n, x0, xd, warm_n)[1]
             assert A > 1.0
             worst["amplified"].append((k, math.nan, A))
-            continue
-        if diverged:  # the kernel returns the warm start: the same fallback as numpy's
+        elif diverged:  # the kernel returns the warm start: the same fallback as numpy's
             np.testing.assert_array_equal(U_h, warm_n)
-            continue
-        err, A = check_plan(n, x0, xd, warm_n, U_h, U_n)
-        worst["errs"].append(err)
-        if A == 1.0:
-            worst["plain_max"] = max(worst["plain_max"], err)
         else:
-            worst["amplified"].append((k, err, A))
+            err, A = check_plan(n, x0, xd, warm_n, U_h, U_n)
+            worst["errs"].append(err)
+            if A == 1.0:
+                worst["plain_max"] = max(worst["plain_max"], err)
+            else:
+                worst["amplified"].append((k, err, A))
+        return result
+
+    shadowed_closed_loop(scenario, "pmp", {}, shadow)
+    assert worst["steps"] > 0
     return worst
 
 

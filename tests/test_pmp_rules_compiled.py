@@ -32,15 +32,13 @@ import copy
 
 import numpy as np
 import pytest
-from conftest import STATES, TARGETS
+from conftest import STATES, TARGETS, shadowed_closed_loop
 from test_pmp_compiled import PLAN_RTOL, ROUNDING, _hessian_function
 
 from mpc_bench.codegen import compiler_status
 from mpc_bench.controllers import build_controller
 from mpc_bench.controllers.base import shift_plan
 from mpc_bench.controllers.step_rules import ProblemOracle, descend
-from mpc_bench.jobs.cell import run_cell
-from mpc_bench.model.robot import load_undercarriage
 from mpc_bench.sim.settings import resolve
 
 pytestmark = pytest.mark.skipif(not compiler_status()[0], reason="no usable C compiler")
@@ -209,29 +207,31 @@ def test_reset_forgets_the_remembered_step(robot):
 
 # ---------------------------------------------------------------------------- replay, slow
 def replay(scenario: str, rule: str) -> dict:
-    """Run numpy ``pmp`` with ``rule`` in closed loop, replay every step through the kernel
-    with the recorded warm start and the numpy rule state before that step."""
-    out = run_cell(scenario, "pmp", {"step": rule}, keep_plans=True)
-    tr, settings = out.trace, out.settings
-    robot = load_undercarriage(out.scenario.robot)
-    n = build_controller("pmp", settings, robot)
-    c = build_controller("pmp", {**settings, "backend": "c"}, robot)
-    result: dict = {"steps": len(tr.t), "plain_max": 0.0, "amplified": [], "floor": []}
-    for k in range(len(tr.t)):
-        U_prev = tr.U[k - 1] if k else np.zeros_like(tr.U[0])
-        x0, xd = tr.x0[k], tr.xdot_d[k]
-        before = copy.deepcopy(n.rule)
-        c.rule = copy.deepcopy(n.rule)
-        n._U, c._U = U_prev, U_prev
-        rn, rc = n._solve(x0, None, xd), c._solve(x0, None, xd)  # the recorded ẋ_d
-        np.testing.assert_array_equal(rn.U, tr.U[k])  # the replay reproduces the record
+    """Run numpy ``pmp`` with ``rule`` in closed loop; on every step run the kernel from the
+    numpy controller's warm start and rule state just before that step, and compare."""
+    result: dict = {"steps": 0, "plain_max": 0.0, "amplified": [], "floor": []}
+    c = None
+
+    def shadow(n, x0, target, xd, solve):
+        nonlocal c
+        if c is None:
+            c = build_controller("pmp", {**n.settings, "backend": "c"}, n.robot)
+        U_prev, before = n._U, copy.deepcopy(n.rule)
+        c.rule, c._U = copy.deepcopy(n.rule), U_prev
+        rn = solve(x0, target, xd)
+        rc = c._solve(x0, None, xd)  # from the same ẋ_d
         err, A = check_step(n, before, x0, xd, shift_plan(U_prev), rn, rc)
+        result["steps"] += 1
         if A == 1.0:
             result["plain_max"] = max(result["plain_max"], err)
         elif A == 0.0:
-            result["floor"].append((k, err))
+            result["floor"].append((result["steps"], err))
         else:
-            result["amplified"].append((k, err, A))
+            result["amplified"].append((result["steps"], err, A))
+        return rn
+
+    shadowed_closed_loop(scenario, "pmp", {"step": rule}, shadow)
+    assert result["steps"] > 0
     return result
 
 

@@ -150,21 +150,19 @@ def test_counts_reproduce_and_a_5_percent_slowdown_is_caught(tmp_path, monkeypat
     p = tmp_path / "instructions.json"
     written = ic.run_gate(names, p, update=True)
     assert set(written.now) == set(names) and not written.failed
-    # unchanged code: the same counts within the threshold, every entry passes
-    again = ic.run_gate(names, p)
-    assert not again.failed, again.problems
-    for n in names:
-        assert abs(again.ratios[n] - 1.0) < ic.DEFAULT_THRESHOLD - 1.0
-    # 5 % of added work in one entry: that entry fails, the other passes
+    # one more count, with 5 % of added work in the second entry: the first (unchanged code)
+    # reproduces its count within the threshold and passes; the second fails, and its ratio
+    # inside 1.05 ± 0.01 says that its own count reproduced too
     slowed = ic.run_gate(names, p, slowdown={names[1]: 1.05})
-    assert slowed.problems[names[1]] and not slowed.problems[names[0]]
-    assert 1.04 < slowed.ratios[names[1]] < 1.06
+    assert not slowed.problems[names[0]], slowed.problems
+    assert abs(slowed.ratios[names[0]] - 1.0) < ic.DEFAULT_THRESHOLD - 1.0
+    assert slowed.problems[names[1]] and 1.04 < slowed.ratios[names[1]] < 1.06
     # a child that fails (a malformed stored state) is one line for its entry, and fails the gate
     data = json.loads(p.read_text(encoding="utf-8"))
     data["states"]["pf"]["x0"] = [[0.0]] * len(data["states"]["pf"]["x0"])
     p.write_text(json.dumps(data), encoding="utf-8")
     monkeypatch.delenv("CI", raising=False)
-    argv = ["regress", "--counter", "instructions", "--controllers", ",".join(names)]
+    argv = ["regress", "--counter", "instructions", "--controllers", "pf"]
     assert cli_main([*argv, "--baseline", str(p)]) == 1
     out = capsys.readouterr().out
     (line,) = [ln for ln in out.splitlines() if ln.startswith("pf ")]

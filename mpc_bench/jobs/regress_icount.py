@@ -515,16 +515,27 @@ class Counter:
     unit_instructions: float  #: instructions per :func:`work_unit` call
 
 
+#: the probe's result per (shim, child environment, parent-side key fields): what the probe
+#: measures depends on nothing else, so a second gate in one process (the tests, the Python
+#: API) does not pay for a second valgrind start-up of about 4 s
+_PROBED: dict[tuple[str, tuple[tuple[str, str], ...], tuple[tuple[str, str], ...]], Counter] = {}
+
+
 def start_counter() -> Counter:
-    """Build the shim and run the probe child (method, step 3); BaselineError with one line
-    when that fails (nothing can be counted here)."""
+    """Build the shim and run the probe child (method, step 3), once per process and child
+    environment; BaselineError with one line when that fails (nothing can be counted here)."""
     shim = build_shim()
     static = {"compiler": compiler_version(), "valgrind": _first_line(["valgrind", "--version"])}
+    memo = (str(shim), tuple(sorted(child_env().items())), tuple(sorted(static.items())))
+    if memo in _PROBED:
+        return _PROBED[memo]
     try:
         probe = _run_child(None, shim, None, 0, static)
     except ChildFailed as exc:
         raise BaselineError(f"the instruction gate cannot count here: {exc}") from None
-    return Counter(shim, static, probe.key, probe.instructions / probe.steps)
+    counter = Counter(shim, static, probe.key, probe.instructions / probe.steps)
+    _PROBED[memo] = counter
+    return counter
 
 
 def count_entries(
