@@ -3,6 +3,7 @@ members, and results that hold under another CPU's BLAS kernels."""
 
 from __future__ import annotations
 
+import inspect
 import json
 import math
 import os
@@ -10,19 +11,22 @@ import re
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
 from functools import partial
 
 import numpy as np
 import pytest
 
 from mpc_bench.errors import ConfigError
-from mpc_bench.jobs.cell import run_cell
+from mpc_bench.jobs.cell import run_cell, run_settings
 from mpc_bench.jobs.claims import over_members
+from mpc_bench.jobs.executor import CellResult
 from mpc_bench.model.robot import load_undercarriage
 from mpc_bench.sim.loop import ClosedLoop
 from mpc_bench.sim.perturb import MODELS, PerturbSpec, parse_models, perturbed_scenario
-from mpc_bench.sim.scenario import load_scenario
+from mpc_bench.sim.scenario import Scenario, load_scenario
 from mpc_bench.sim.settings import resolve
+from mpc_bench.store.atomic import json_bytes, to_jsonable
 from mpc_bench.store.ensemble_stats import (
     distribution,
     fixed_step_sensitive,
@@ -32,6 +36,8 @@ from mpc_bench.store.ensemble_stats import (
     verdicts_agree,
     wilson_interval,
 )
+from mpc_bench.store.records import RunRecord
+from mpc_bench.store.results import RUN_JSON
 
 
 # ---------------------------------------------------------------------------- verdicts
@@ -144,12 +150,51 @@ def test_every_model_moves_the_closed_loop(model):
     assert b.record.settings["perturb"] == model and b.record.settings["member"] == 1
 
 
+# ------------------------------------------------------- shared closed loops of this process
+#: members of the ensembles below (the spreads, the claims, the nominal runs of the BLAS test)
+MEMBERS = 4
+
+#: resolved settings of a run -> its record: each closed loop once per process, whichever
+#: tests need it (the claims on fig5 run the very members the spreads judge)
+_RECORDS: dict[str, RunRecord] = {}
+
+
+def _record(scenario: str | Scenario, controller: str, overrides: dict) -> RunRecord:
+    """``run_cell(scenario, controller, overrides).record``, run once per process for each
+    scenario, controller and resolved settings: a closed loop is determined by these (and
+    the kernels this process runs under), so a second call is given the first's record."""
+    sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
+    settings = run_settings(sc, overrides, controller)
+    key = json.dumps([sc.to_dict(), controller, to_jsonable(settings)], sort_keys=True)
+    if key not in _RECORDS:
+        _RECORDS[key] = run_cell(sc, controller, overrides).record
+    return _RECORDS[key]
+
+
+class _SharedRunsExecutor:
+    """An executor (mpc_bench.jobs.executor) running each cell in this process through
+    :func:`_record`: what ``LocalExecutor(1, in_process=True)`` hands back (the run.json of
+    the cell, ``execute``), without running a closed loop this process has run already."""
+
+    description = "this process, closed loops shared with the other tests"
+
+    def run(self, tasks, done, progress) -> bool:
+        for t in tasks:
+            rec = replace(_record(t.source, t.controller, t.overrides), config_name=t.config)
+            done(CellResult(t.name, "ok", "", 0.0, {RUN_JSON: json_bytes(rec.to_dict())}))
+        return False
+
+
+def _member(m: int, **overrides) -> dict:
+    """The overrides of member ``m`` of :data:`MEMBERS` under ``perturb = initial``."""
+    return {"gap_every": 0, **overrides, "member": m, "members": MEMBERS, "perturb": "initial"}
+
+
 # ------------------------------------------------------- well posed or rounding-sensitive
-def _spread(scenario, controller, overrides, members=4):
+def _spread(scenario, controller, overrides):
     peaks, costs = [], []
-    for m in range(members):
-        ov = {"gap_every": 0, **overrides, "member": m, "members": members, "perturb": "initial"}
-        met = run_cell(scenario, controller, ov).metrics
+    for m in range(MEMBERS):
+        met = _record(scenario, controller, _member(m, **overrides)).metrics
         peaks.append(met.steer_rate_peak_cmd)
         costs.append(met.closed_loop_cost)
     return distribution(peaks), distribution(costs)
@@ -184,13 +229,26 @@ def test_fixed_step_pmp_has_a_spread_under_initial(scenario):
 #: OpenBLAS core types every x86-64 CPU can execute (the kernels the CPU would not pick)
 CORETYPES = ("Prescott", "Sandybridge")
 
-_PROBE = """
-import json, sys
+#: the cells of the well-posed BLAS test on fig5: (label, controller, overrides), each the
+#: nominal member 0 of the ensembles above (the unperturbed run)
+WELL_POSED = [
+    ("ipopt", "ipopt", _member(0)),
+    ("pmp-gbb", "pmp", _member(0, step="gbb")),
+    ("pf", "pf", _member(0)),
+    ("pmp", "pmp", _member(0)),
+]
+
+
+def _figures(metrics) -> list[float]:
+    return [metrics.closed_loop_cost, metrics.steer_rate_peak_cmd, metrics.r_min]
+
+
+_PROBE = f"""
+import json
 from mpc_bench.jobs.cell import run_cell
-out = {}
-for label, ctrl, ov in [("ipopt", "ipopt", {}), ("pmp-gbb", "pmp", {"step": "gbb"}),
-                        ("pf", "pf", {}), ("pmp", "pmp", {})]:
-    m = run_cell("fig5_singular_passes", ctrl, {"gap_every": 0, **ov}).metrics
+out = {{}}
+for label, ctrl, ov in {WELL_POSED!r}:
+    m = run_cell("fig5_singular_passes", ctrl, ov).metrics
     out[label] = [m.closed_loop_cost, m.steer_rate_peak_cmd, m.r_min]
 print(json.dumps(out))
 """
@@ -226,10 +284,28 @@ def _run_probe(script: str, coretype: str | None):
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-def _probes(script: str, coretypes) -> list:
-    """The last JSON line of ``script`` run under each core type, in their order."""
+#: the variables of the environment that _probe_env sets
+_KERNEL_VARS = ("OPENBLAS_NUM_THREADS", "OPENBLAS_CORETYPE", "NPY_DISABLE_CPU_FEATURES")
+
+
+def _kernels_here(coretype: str | None) -> bool:
+    """This process runs under the kernels of ``coretype`` (its environment is the probe's
+    in every variable the probe sets), so its own runs are that probe's."""
+    env = _probe_env(coretype)
+    return all(os.environ.get(k) == env.get(k) for k in _KERNEL_VARS)
+
+
+def _probes(script: str, coretypes, here=None) -> list:
+    """The last JSON line of ``script`` run under each core type, in their order.  ``here``,
+    when given, computes that value in this process: it stands for the probe of the core type
+    this process runs under (:func:`_kernels_here`), while the others run."""
+    local = [here is not None and _kernels_here(ct) for ct in coretypes]
+    others = [ct for ct, loc in zip(coretypes, local, strict=True) if not loc]
     with ThreadPoolExecutor(PROBE_JOBS) as pool:
-        return list(pool.map(partial(_run_probe, script), coretypes))
+        runs = pool.map(partial(_run_probe, script), others)  # submitted now
+        mine = here() if any(local) else None
+        rest = iter(list(runs))
+    return [mine if loc else next(rest) for loc in local]
 
 
 @pytest.mark.slow
@@ -237,9 +313,15 @@ def test_well_posed_results_hold_under_other_blas_kernels():
     """The well-posed cells give the same figures under every OpenBLAS core type and with
     numpy's SIMD dispatch off (measured: costs within 1e-8 relative); fixed-step pmp is one
     draw per kernel (measured on fig5: peaks 7.9-26 rad/s), so it is reported as an ensemble
-    and never compared exactly."""
+    and never compared exactly.  The CPU's own kernels are this process's when it runs under
+    them (make test): its runs of these cells, shared with the spreads above."""
+
+    def here():
+        return {lab: _figures(_record("fig5_singular_passes", c, ov).metrics)
+                for lab, c, ov in WELL_POSED}  # fmt: skip
+
     kinds = (None, *CORETYPES, NUMPY_PLAIN)
-    runs = dict(zip(kinds, _probes(_PROBE, kinds), strict=True))
+    runs = dict(zip(kinds, _probes(_PROBE, kinds, here), strict=True))
     ref = runs[None]
     for ct, got in runs.items():
         for label in ("ipopt", "pmp-gbb", "pf"):
@@ -369,17 +451,24 @@ def test_compiled_tier_gives_the_same_bits_with_and_without_march_native(tmp_pat
     assert len({m["library_sha256"] for m in metas}) == len(metas)
 
 
-_CLAIMS_PROBE = """
+def _claims_words(executor, members):
+    """[claim, k, n, word] of every claim on fig5 over ``members`` members, run by
+    ``executor`` (in this process, or the probe's own, :data:`_CLAIMS_PROBE`)."""
+    from mpc_bench.bench import select_scenarios
+    from mpc_bench.jobs.claims import PF_VARIANTS, over_members, run_claims, step_verdicts
+
+    scen = select_scenarios(["fig5_singular_passes"])
+    rows, per_member, _ = run_claims(scen, executor, None, members)
+    sets = [step_verdicts(m) for m in per_member]
+    return [[v["claim"], v["k"], v["n"], v["word"]]
+            for pf, _ in PF_VARIANTS for v in over_members([s[pf] for s in sets])]  # fmt: skip
+
+
+_CLAIMS_PROBE = f"""
 import json
-from mpc_bench.bench import select_scenarios
-from mpc_bench.jobs.claims import PF_VARIANTS, claims_cells, over_members, run_claims, step_verdicts
 from mpc_bench.jobs.executor import LocalExecutor
-scen = select_scenarios(["fig5_singular_passes"])
-rows, per_member, _ = run_claims(scen, LocalExecutor(1, in_process=True), None, 4)
-sets = [step_verdicts(m) for m in per_member]
-out = [[v["claim"], v["k"], v["n"], v["word"]]
-       for pf, _ in PF_VARIANTS for v in over_members([s[pf] for s in sets])]
-print(json.dumps(out))
+{inspect.getsource(_claims_words)}
+print(json.dumps(_claims_words(LocalExecutor(1, in_process=True), {MEMBERS})))
 """
 
 
@@ -387,8 +476,10 @@ print(json.dumps(out))
 def test_claims_verdicts_agree_under_another_blas_kernel():
     """The claims over 4 members on fig5 under the CPU's own kernels and under OpenBLAS
     Sandybridge: every claim gives the same word, or k/M values inside each other's Wilson
-    intervals (docs/ensembles.md)."""
-    a, b = _probes(_CLAIMS_PROBE, (None, "Sandybridge"))
+    intervals (docs/ensembles.md).  The CPU's own kernels are this process's when it runs
+    under them (make test): its closed loops, shared with the spreads above."""
+    here = partial(_claims_words, _SharedRunsExecutor(), MEMBERS)
+    a, b = _probes(_CLAIMS_PROBE, (None, "Sandybridge"), here)
     assert [r[0] for r in a] == [r[0] for r in b] and len(a) >= 8
     for (claim, ka, na, _), (_, kb, nb, _) in zip(a, b, strict=True):
         assert verdicts_agree((ka, na), (kb, nb)), claim

@@ -57,7 +57,9 @@ def assert_png_of(path, fig) -> None:
     img = matplotlib.image.imread(path)
     dpi = SAVE_DPI
     assert img.shape[:2] == (round(fig.get_figheight() * dpi), round(fig.get_figwidth() * dpi))
-    assert len(np.unique(img.reshape(-1, img.shape[-1]), axis=0)) > 1
+    # more than one colour: some pixel differs from the first (np.unique over the rows, the
+    # same test, sorted millions of pixels: seconds per figure)
+    assert (img != img[0, 0]).any()
 
 
 @pytest.fixture()
