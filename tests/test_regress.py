@@ -9,6 +9,7 @@ where a C compiler is found) is timed the same way.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 
@@ -17,6 +18,7 @@ import pytest
 from mpc_bench.cli import main
 from mpc_bench.codegen import compiler_status
 from mpc_bench.errors import ConfigError
+from mpc_bench.jobs import regress
 from mpc_bench.jobs.regress import (
     SLOWDOWN_ENV,
     BaselineEntry,
@@ -26,6 +28,7 @@ from mpc_bench.jobs.regress import (
     compare_entry,
     gate_entries,
     load_baseline,
+    measure_processes,
     nearest_state,
     normalising_groups,
     parse_slowdown,
@@ -61,16 +64,50 @@ def gate(*argv: str) -> int:
     return main(["regress", *argv, "--processes", "1"])
 
 
+#: members of pmp's ensemble band in :func:`baseline` (the gate's is BAND_MEMBERS = 8): the
+#: tests read that the baseline holds a band around its own figures and judge runs by it,
+#: which does not depend on how many members drew it (each is a 0.5 s closed loop)
+TEST_BAND_MEMBERS = 2
+
+
 @pytest.fixture(scope="module")
 def baseline(tmp_path_factory):
     path = tmp_path_factory.mktemp("regress") / "baseline.json"
     argv = ["regress", "--update", "--baseline", str(path), "--controllers", "pmp"]
-    assert main([*argv, "--processes", "2"]) == 0
+    band = functools.partial(regress.figure_band, members=TEST_BAND_MEMBERS)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(regress, "figure_band", band)
+        assert main([*argv, "--processes", "2"]) == 0
     return path
 
 
 def _entry(path):
     return json.loads(path.read_text())["controllers"]["pmp"]
+
+
+@pytest.fixture(scope="module")
+def pmp_measurement(tmp_path_factory):
+    """One gate measurement of unchanged pmp in this process (``--processes 1``), saved as
+    ``--update --baseline FILE`` saves one (less the ensemble band, which only a baseline's
+    entry is judged by): the tests that judge an unchanged run against doctored baselines read
+    it with ``--measurement`` instead of measuring the same workload again for every verdict
+    (the judging code after the measurement is the same, :func:`run_gate`)."""
+    from mpc_bench.store import atomic
+
+    now, differ = measure_processes(["pmp"], processes=1)
+    assert differ == []
+    path = tmp_path_factory.mktemp("measurement") / "pmp.json"
+    path.write_text(json.dumps(baseline_data([now], atomic.environment())))
+    return path
+
+
+@pytest.fixture()
+def no_bands(monkeypatch):
+    """``--update`` without the ensemble band of a rounding-sensitive entry (pmp, pmp[c]:
+    eight more closed loops of it, 3.9 s for pmp), for the timing tests: they measure their
+    baseline in the same process as the check, whose closed loop then reproduces the
+    baseline's figures exactly, so the entry is held to RTOL instead of its band."""
+    monkeypatch.setattr(regress, "_with_bands", lambda now: now)
 
 
 def test_update_writes_every_figure(baseline):
@@ -102,9 +139,12 @@ def test_slowdown_fails_the_gate(baseline, monkeypatch, capsys):
 
 
 @pytest.mark.slow
-def test_rounding_sensitive_entry_is_judged_by_its_band(baseline, tmp_path, capsys):
+def test_rounding_sensitive_entry_is_judged_by_its_band(
+    baseline, pmp_measurement, tmp_path, capsys
+):
     """Fixed-step pmp amplifies rounding: its baseline holds an ensemble band, and a run is
-    judged by the band (another CPU's sample passes), not to 1e-6 relative."""
+    judged by the band (another CPU's sample passes), not to 1e-6 relative.  The run is one
+    measurement of unchanged pmp (:func:`pmp_measurement`) judged against both baselines."""
     data = json.loads(baseline.read_text())
     e = data["controllers"]["pmp"]
     lo, hi = e["cost_band"]
@@ -114,14 +154,15 @@ def test_rounding_sensitive_entry_is_judged_by_its_band(baseline, tmp_path, caps
     e["closed_loop_cost"] *= 1 + 1e-4
     inside = tmp_path / "inside.json"
     inside.write_text(json.dumps(data))
-    assert gate("--baseline", str(inside), "--controllers", "pmp") == 0
+    run = ("--controllers", "pmp", "--measurement", str(pmp_measurement))
+    assert gate("--baseline", str(inside), *run) == 0
     # a band that the run's figure lies far outside of: a changed controller (the baseline's
     # own figure moved into it, or the baseline would be refused as inconsistent)
     e["cost_band"] = [lo * 10.0, hi * 10.0]
     e["closed_loop_cost"] = lo * 10.0
     outside = tmp_path / "outside.json"
     outside.write_text(json.dumps(data))
-    assert gate("--baseline", str(outside), "--controllers", "pmp") == 1
+    assert gate("--baseline", str(outside), *run) == 1
     assert "outside the ensemble band" in capsys.readouterr().out
 
 
@@ -385,18 +426,19 @@ def test_default_selection_has_the_compiled_tier():
 
 @needs_cc
 @pytest.mark.slow
-def test_compiled_slowdown_fails_the_gate(tmp_path, monkeypatch, capsys):
-    # the compiled pmp step takes ~0.1 ms here; +2 ms of busy-wait is ~20× it
+def test_compiled_slowdown_fails_the_gate(tmp_path, monkeypatch, capsys, no_bands):
+    # the compiled pmp step takes ~0.01-0.02 ms here (0.1 ms on a slow machine); +0.4 ms of
+    # busy-wait is ~20-40× it (4× on the slow one), far above the 1.5× threshold
     path = tmp_path / "baseline.json"
     assert gate("--update", "--baseline", str(path), "--controllers", "pmp[c]") == 0
-    monkeypatch.setenv(SLOWDOWN_ENV, "pmp[c]=0.002")
+    monkeypatch.setenv(SLOWDOWN_ENV, "pmp[c]=0.0004")
     assert gate("--baseline", str(path), "--controllers", "pmp[c]") == 1
     out = capsys.readouterr().out
     assert "FAIL" in out and "norm_time_median" in out
 
 
 @pytest.mark.slow
-def test_cross_normalised_check_catches_one_slowed_entry(tmp_path, monkeypatch, capsys):
+def test_cross_normalised_check_catches_one_slowed_entry(tmp_path, monkeypatch, capsys, no_bands):
     """Three interleaved entries; pmp made 2x slower (CPU burnt in proportion to its own step)
     fails the cross-normalised check while the others pass it."""
     path = tmp_path / "baseline.json"

@@ -107,11 +107,33 @@ def test_preset_default_is_the_documented_grid():
     assert sw.fixed["gap_every"] == 10
 
 
+#: the tiny local sweep's axes: K = 50 makes pmp diverge
+TINY_AXES = ("--K", "0.065,50", "--N", "4,8", "--iterations", "5")
+
+
+@pytest.fixture(scope="module")
+def tiny_sweep(tmp_path_factory):
+    """(scenario path, output folder) of one local sweep over :data:`TINY_AXES` (``--jobs 1``),
+    run once for the tests that read it: the local outputs and resume, and the Dask table
+    compared with this local one.  A test that writes into it works on a copy."""
+    from conftest import TINY_SCENARIO
+
+    d = tmp_path_factory.mktemp("tune")
+    scenario = d / "tiny.toml"
+    scenario.write_text(TINY_SCENARIO)
+    out = d / "local"
+    assert main(_argv(str(scenario), out, *TINY_AXES, "--jobs", "1")) == 0
+    return str(scenario), out
+
+
 @pytest.mark.slow
-def test_tiny_local_sweep_outputs_diverged_marks_and_resume(scenario, tmp_path, monkeypatch):
+def test_tiny_local_sweep_outputs_diverged_marks_and_resume(tiny_sweep, tmp_path, monkeypatch):
+    import shutil
+
+    scenario, local = tiny_sweep
     out = tmp_path / "out"
-    argv = _argv(scenario, out, "--K", "0.065,50", "--N", "4,8", "--iterations", "5")
-    assert main([*argv, "--jobs", "1"]) == 0
+    shutil.copytree(local, out)  # the resume below rewrites its files
+    argv = _argv(scenario, out, *TINY_AXES)
     rows = _rows(out)
     assert len(rows) == 4 and list(rows[0])[:3] == ["K", "N", "iterations"]
     assert all(r["status"] == "ok" for r in rows)
@@ -207,20 +229,20 @@ def test_dask_missing_names_the_extra(scenario, tmp_path, capsys, monkeypatch):
 
 
 @pytest.mark.slow
-def test_dask_cluster_gives_the_local_table(scenario, tmp_path):
+def test_dask_cluster_gives_the_local_table(tiny_sweep, tmp_path):
     distributed = pytest.importorskip("dask.distributed")
-    argv = ["--K", "0.065,50", "--N", "4,8", "--iterations", "5"]
-    assert main(_argv(scenario, tmp_path / "local", *argv, "--jobs", "1")) == 0
+    scenario, local_out = tiny_sweep
     with distributed.LocalCluster(
         n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
     ) as cluster:
         dask_out = tmp_path / "dask"
-        assert main(_argv(scenario, dask_out, *argv, "--dask", cluster.scheduler_address)) == 0
+        argv = _argv(scenario, dask_out, *TINY_AXES, "--dask", cluster.scheduler_address)
+        assert main(argv) == 0
 
     def strip(rows):
         return [{k: v for k, v in r.items() if k not in tune.TIMING_COLUMNS} for r in rows]
 
-    local, remote = _rows(tmp_path / "local"), _rows(dask_out)
+    local, remote = _rows(local_out), _rows(dask_out)
     assert strip(remote) == strip(local)
     assert all(not math.isnan(float(r["time_p99_s"])) for r in remote)
 
