@@ -15,6 +15,22 @@ import pytest
 from mpc_bench.cli import main
 from mpc_bench.jobs.regress import SCHEMA, workload
 
+_PLACEHOLDER: list[bytes] = []  #: the PNG of :func:`figures_not_drawn`, drawn once
+
+
+@pytest.fixture()
+def figures_not_drawn(monkeypatch):
+    """The figures of the commands of a test are built and saved, as a placeholder PNG instead
+    of one drawn by Agg: drawing the bench report's and the tune heatmaps' figures was about
+    70 % of a one-cell bench or tune here.  For the resume and warning tests, which read no
+    figure (tests/test_bench.py, tests/test_tune.py and tests/test_plots.py check drawn ones; a
+    bench with a dead worker still draws its own, below).  Module fixtures draw theirs."""
+    from mpc_bench.store import figures
+
+    if not _PLACEHOLDER:
+        _PLACEHOLDER.append(figures.png_bytes(figures.new_figure((0.1, 0.1)), dpi=10))
+    monkeypatch.setattr(figures, "png_bytes", lambda fig, dpi=120: _PLACEHOLDER[0])
+
 
 def one_line(capsys) -> str:
     """The single stderr line of a command that failed (asserts there is exactly one)."""
@@ -221,6 +237,7 @@ def test_damaged_run_file_is_one_line_in_compare(bench_dir, tmp_path, capsys, fi
     assert file in line and words in line, line
 
 
+@pytest.mark.usefixtures("figures_not_drawn")
 @pytest.mark.parametrize(
     "file,damage", [c[1:3] for c in RUN_FILE_CASES], ids=[c[0] for c in RUN_FILE_CASES]
 )
@@ -231,12 +248,14 @@ def test_resume_reruns_a_damaged_cell(bench_dir, tmp_path, capsys, file, damage)
     assert main(["compare", str(out)]) == 0  # the rerun cell reads back whole
 
 
+@pytest.mark.usefixtures("figures_not_drawn")
 def test_resume_keeps_an_intact_cell(bench_dir, tmp_path, capsys):
     out, _ = _damaged_copy(bench_dir, tmp_path, "run.json", lambda p: None)
     assert main(_bench_argv(str(bench_dir / "tiny.toml"), out, "--resume")) == 0
     assert "(0 to run, 1 resumed)" in capsys.readouterr().err
 
 
+@pytest.mark.usefixtures("figures_not_drawn")
 def test_tune_resume_reruns_a_cut_trace(bench_dir, tmp_path, capsys):
     out = tmp_path / "tune"
     argv = ["tune", "--K", "0.065", "--scenario", str(bench_dir / "tiny.toml"),
@@ -419,6 +438,7 @@ def test_absurd_bench_matrix(monkeypatch):
         bench.build_matrix(spec)
 
 
+@pytest.mark.usefixtures("figures_not_drawn")
 def test_unread_setting_is_a_warning(bench_dir, tmp_path, capsys):
     scen = str(bench_dir / "tiny.toml")
     argv = ["run", "--scenario", scen, "--controller", "pf", "--out", str(tmp_path),
