@@ -125,6 +125,22 @@ def register_controller(monkeypatch):
     return register
 
 
+_PLACEHOLDER: list[bytes] = []  #: the PNG of :func:`figures_not_drawn`, drawn once
+
+
+@pytest.fixture()
+def figures_not_drawn(monkeypatch):
+    """The figures of a test's commands are built and saved, as a placeholder PNG instead of
+    one drawn by Agg: drawing the bench report's and the tune heatmaps' figures was about 70 %
+    of a one-cell bench or tune.  For tests that read no figure (the fault and resume tests);
+    tests/test_bench.py, tests/test_tune.py and tests/test_plots.py check drawn ones."""
+    from mpc_bench.store import figures
+
+    if not _PLACEHOLDER:
+        _PLACEHOLDER.append(figures.png_bytes(figures.new_figure((0.1, 0.1)), dpi=10))
+    monkeypatch.setattr(figures, "png_bytes", lambda fig, dpi=120: _PLACEHOLDER[0])
+
+
 def shadowed_closed_loop(scenario: str, controller: str, overrides: dict, shadow) -> dict:
     """Run the numpy ``controller`` in the closed loop of ``run_cell`` (same settings, same
     scenario) with every step's ``_solve`` replaced by ``shadow(ctrl, x0, target, xdot_d,

@@ -15,22 +15,6 @@ import pytest
 from mpc_bench.cli import main
 from mpc_bench.jobs.regress import SCHEMA, workload
 
-_PLACEHOLDER: list[bytes] = []  #: the PNG of :func:`figures_not_drawn`, drawn once
-
-
-@pytest.fixture()
-def figures_not_drawn(monkeypatch):
-    """The figures of the commands of a test are built and saved, as a placeholder PNG instead
-    of one drawn by Agg: drawing the bench report's and the tune heatmaps' figures was about
-    70 % of a one-cell bench or tune here.  For the resume and warning tests, which read no
-    figure (tests/test_bench.py, tests/test_tune.py and tests/test_plots.py check drawn ones; a
-    bench with a dead worker still draws its own, below).  Module fixtures draw theirs."""
-    from mpc_bench.store import figures
-
-    if not _PLACEHOLDER:
-        _PLACEHOLDER.append(figures.png_bytes(figures.new_figure((0.1, 0.1)), dpi=10))
-    monkeypatch.setattr(figures, "png_bytes", lambda fig, dpi=120: _PLACEHOLDER[0])
-
 
 def one_line(capsys) -> str:
     """The single stderr line of a command that failed (asserts there is exactly one)."""

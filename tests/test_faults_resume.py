@@ -25,23 +25,6 @@ from conftest import TINY_SCENARIO  # noqa: E402
 pytestmark = pytest.mark.usefixtures("figures_not_drawn")
 
 
-_PLACEHOLDER: list[bytes] = []  #: the PNG of :func:`figures_not_drawn`, drawn once
-
-
-@pytest.fixture()
-def figures_not_drawn(monkeypatch):
-    """The figures of every command here are built and saved, as a placeholder PNG instead of
-    one drawn by Agg: drawing the bench report's and the tune heatmaps' figures was about 70 %
-    of a one-cell bench or tune, and no test here reads a figure (tests/test_bench.py,
-    tests/test_tune.py and tests/test_plots.py check the drawn ones).  The module fixture
-    :func:`bench_dir` draws its own."""
-    from mpc_bench.store import figures
-
-    if not _PLACEHOLDER:
-        _PLACEHOLDER.append(figures.png_bytes(figures.new_figure((0.1, 0.1)), dpi=10))
-    monkeypatch.setattr(figures, "png_bytes", lambda fig, dpi=120: _PLACEHOLDER[0])
-
-
 def _bench_argv(scenario, out, *extra):
     return ["bench", "--scenarios", str(scenario), "--controllers", "pf", "--out", str(out),
             "--no-progress", "--gap-every", "0", "--jobs", "1", "--backends", "numpy",
