@@ -178,8 +178,11 @@ class ALOracle:
         return np.where(out, 0.0, g) if out.any() else g
 
     def cost(self, U: np.ndarray) -> float:
-        psi, _ = self._psi(self.rates(U))
-        return self.problem.cost(self.x0, self.xdot_d, U) + psi
+        # one forward pass for both terms (Z0 is free_response(x0): J(U) of Problem.cost)
+        U = np.asarray(U, dtype=float)
+        Z = self.problem.forward(self.Z0, U)
+        psi, _ = self._psi(self.rates_z(Z))
+        return self.problem.cost_of_z(Z, self.xdot_d, U) + psi
 
     def cost_grad(self, U: np.ndarray) -> tuple[float, np.ndarray]:
         L, g = self.al_cost_grad(U)

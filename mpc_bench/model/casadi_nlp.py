@@ -14,7 +14,9 @@ control step.  Used by the ``ipopt`` controller and by :mod:`mpc_bench.model.ref
 
 from __future__ import annotations
 
+import functools
 import math
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -312,6 +314,47 @@ def nlpsol_of(
     return solver, problem if isinstance(problem, ClosedFormNLP) else None
 
 
+def ipopt_terms(cfg: ProblemConfig, C, shooting: str = "multiple") -> NLPTerms:
+    """The terms of :func:`build_ipopt_nlp`'s NLP, p = (x_0, ẋ_d): decision U (single
+    shooting), or w = (vec U, x_1 … x_N) with the defects and the closed-form derivatives
+    (multiple shooting)."""
+    N = cfg.N
+    p = ca.SX.sym("p", N_PARAM)
+    x0, xd = p[:4], p[4:]
+    Uw = ca.SX.sym("U", 2 * N)
+    Um = ca.reshape(Uw, 2, N)  # column k is u_k; matches numpy U.ravel() (row-major)
+    if shooting == "single":
+        J = cost_expr(cfg, C, x0, xd, Um.T)
+        return NLPTerms(Uw, p, J, ca.SX(0, 1))
+    Xw = ca.SX.sym("X", 4 * N)
+    Xm = ca.reshape(Xw, 4, N)  # column k is x_{k+1}
+    us, xs = [Um[:, k] for k in range(N)], [Xm[:, k] for k in range(N)]
+    J, defects = multiple_shooting_terms(cfg, C, x0, xd, us, xs)
+    # w = (vec U, x_1 … x_N): u_k at 2k, x_{k+1} at 2N + 4k
+    closed = multiple_shooting_derivatives(
+        cfg, C, xd, us, xs, range(0, 2 * N, 2), range(2 * N, 6 * N, 4), 6 * N
+    )
+    return NLPTerms(ca.vertcat(Uw, Xw), p, J, ca.vertcat(*defects), closed)
+
+
+def shared_terms(builder: Callable[..., NLPTerms], cfg: ProblemConfig, C, *args) -> NLPTerms:
+    """``builder(cfg, C, *args)``, built once per process and thread for the same problem.
+
+    The symbolic cost, defects and closed-form derivatives took most of a solver's build
+    (measured at N = 16: an ipopt or fatrop controller built in 0.5 s, 0.15 s with the terms
+    shared), and every controller, reference and bench cell of one problem built them anew.
+    SX expressions are immutable: each caller still makes its own problem dict, ClosedFormNLP
+    and ``nlpsol`` from them, so that sharing changes no number and no solver; not across
+    threads, as CasADi's reference counts are not atomic."""
+    C = np.ascontiguousarray(C, dtype=float)
+    return _shared_terms(builder, cfg, C.tobytes(), C.shape, args, threading.get_ident())
+
+
+@functools.lru_cache(maxsize=16)
+def _shared_terms(builder, cfg, C_bytes: bytes, shape: tuple, args: tuple, thread: int):
+    return builder(cfg, np.frombuffer(C_bytes, dtype=float).reshape(shape), *args)
+
+
 def build_ipopt_nlp(
     cfg: ProblemConfig,
     C,
@@ -338,28 +381,11 @@ def build_ipopt_nlp(
     """
     if shooting not in SHOOTINGS:
         raise ConfigError(f"shooting = {shooting!r} is unknown; use single or multiple")
-    N = cfg.N
-    p = ca.SX.sym("p", N_PARAM)
-    x0, xd = p[:4], p[4:]
-    Uw = ca.SX.sym("U", 2 * N)
-    Um = ca.reshape(Uw, 2, N)  # column k is u_k; matches numpy U.ravel() (row-major)
-    if shooting == "single":
-        J = cost_expr(cfg, C, x0, xd, Um.T)
-        terms = NLPTerms(Uw, p, J, ca.SX(0, 1))
-    else:
-        Xw = ca.SX.sym("X", 4 * N)
-        Xm = ca.reshape(Xw, 4, N)  # column k is x_{k+1}
-        us, xs = [Um[:, k] for k in range(N)], [Xm[:, k] for k in range(N)]
-        J, defects = multiple_shooting_terms(cfg, C, x0, xd, us, xs)
-        # w = (vec U, x_1 … x_N): u_k at 2k, x_{k+1} at 2N + 4k
-        closed = multiple_shooting_derivatives(
-            cfg, C, xd, us, xs, range(0, 2 * N, 2), range(2 * N, 6 * N, 4), 6 * N
-        )
-        terms = NLPTerms(ca.vertcat(Uw, Xw), p, J, ca.vertcat(*defects), closed)
+    terms = shared_terms(ipopt_terms, cfg, C, shooting)
     opts = ipopt_options(tol, max_iter, warm_start, options)
     solver, oracle = nlpsol_of(f"ipopt_{shooting}", "ipopt", terms, derivatives, opts, make_solver)
     n_w, n_g = int(terms.x.numel()), int(terms.g.numel())
-    return IpoptNLP(solver, shooting, N, n_w, n_g, oracle=oracle)
+    return IpoptNLP(solver, shooting, cfg.N, n_w, n_g, oracle=oracle)
 
 
 # ----------------------------------------------------------------------------- the constrained NLP
@@ -580,7 +606,7 @@ def build_fatrop_nlp(
     tol = float(tol)
     if not (tol > 0 and math.isfinite(tol)):
         raise ConfigError(f"fatrop tolerance {tol!r} must be a finite number > 0")
-    terms = stage_ordered_nlp(cfg, C)
+    terms = shared_terms(stage_ordered_nlp, cfg, C)
     extra = dict(options or {})
     fatrop_opts = {"print_level": 0, "tol": tol, "max_iter": int(max_iter)}
     fatrop_opts.update(extra.pop("fatrop", {}))

@@ -473,7 +473,12 @@ class Problem:
     def cost(self, x0, xdot_d, U, kind: str | None = None) -> float:
         """J(U) of docs/problem.md (the k = 0 state term left out) on the given potential."""
         U = np.asarray(U, dtype=float)
-        Z = self.forward(self.free_response(x0), U)
+        return self.cost_of_z(self.forward(self.free_response(x0), U), xdot_d, U, kind)
+
+    def cost_of_z(self, Z, xdot_d, U, kind: str | None = None) -> float:
+        """:meth:`cost` given the predicted states Z = :meth:`forward` (free response, U): the
+        same operations, for a caller that has Z already (pmp's augmented Lagrangian, whose
+        rate terms need it too)."""
         N = self.cfg.N
         ev = Z[N:] - xdot_d
         J = 0.5 * float((U * U * self._rdiag).sum()) + 0.5 * float((ev * ev * self._qv).sum())
