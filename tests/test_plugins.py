@@ -2,8 +2,8 @@
 
 Entry points are made as the installed distributions' metadata is: a ``*.dist-info`` folder on
 ``sys.path`` with an ``entry_points.txt``, which importlib.metadata reads like any other (no
-install).  The slow test at the end installs each example of examples/ into a throwaway
-virtual environment and runs the command line there.
+install).  The slow test at the end installs the examples of examples/ into a throwaway
+virtual environment (one for the three) and runs the command line there.
 """
 
 from __future__ import annotations
@@ -326,36 +326,49 @@ def _example_venv(tmp: Path) -> Path:
     return env
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("folder, spec, name", EXAMPLE_PLUGINS)
-def test_an_installed_example_runs_end_to_end(tmp_path, folder, spec, name):
-    if name == "do-mpc":
-        pytest.importorskip("do_mpc")
-    env = _example_venv(tmp_path)
+@pytest.fixture(scope="module")
+def examples_installed(tmp_path_factory):
+    """(python, ``mpc-bench list --json`` controllers by name, the environment without
+    PYTHONPATH) of one throwaway environment into which one pip call installed every example
+    (from copies: the build leaves nothing in the checkout).  One install and one listing
+    serve the three tests: each pip call and each start of the command line took 2-4 s."""
+    tmp = tmp_path_factory.mktemp("examples")
+    env = _example_venv(tmp)
     py = env / "bin" / "python"
-    source = tmp_path / folder  # a copy: the build leaves nothing in the checkout
-    shutil.copytree(EXAMPLES / folder, source)
+    sources = []
+    for folder, _, _ in EXAMPLE_PLUGINS:
+        sources.append(str(tmp / folder))
+        shutil.copytree(EXAMPLES / folder, tmp / folder)
     run_env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     subprocess.run(
         [sys.executable, "-m", "pip", "--python", str(py), "install", "--no-deps"]
-        + ["--no-build-isolation", "--no-index", "-q", str(source)],
+        + ["--no-build-isolation", "--no-index", "-q", *sources],
         check=True,
         env=run_env,
-        cwd=tmp_path,
+        cwd=tmp,
         capture_output=True,
     )
-    scen = tmp_path / "s.toml"
-    scen.write_text(SCEN)
     listed = subprocess.run(
         [str(py), "-m", "mpc_bench", "list", "--json"],
         env=run_env,
-        cwd=tmp_path,
+        cwd=tmp,
         capture_output=True,
         text=True,
         check=True,
     )
     ctrl = {c["name"]: c for c in json.loads(listed.stdout)["controllers"]}
+    return py, ctrl, run_env
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("folder, spec, name", EXAMPLE_PLUGINS)
+def test_an_installed_example_runs_end_to_end(tmp_path, folder, spec, name, examples_installed):
+    if name == "do-mpc":
+        pytest.importorskip("do_mpc")
+    py, ctrl, run_env = examples_installed
     assert ctrl[name]["available"] and ctrl[name]["origin"].startswith("entry point of ")
+    scen = tmp_path / "s.toml"
+    scen.write_text(SCEN)
     proc = subprocess.run(
         [str(py), "-m", "mpc_bench", "run", "--scenario", str(scen), "--controller", name]
         + ["--set", "gap_every=2", "--out", str(tmp_path / "runs"), "--json"],

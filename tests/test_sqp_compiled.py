@@ -257,13 +257,13 @@ def _replay(name: str, scenario: str):
     c = build_controller(
         name, {**out.settings, "backend": "c"}, load_undercarriage(out.scenario.robot)
     )
-    rows = []
+    rows, xdot_d = [], np.empty_like(tr.xdot_d)
     for k in range(len(tr.t)):
         U_prev = tr.U[k - 1] if k else np.zeros_like(tr.U[0])
-        U, J, status, it, _, _, xdot_d = c._kernel(tr.x0[k], tr.target[k, 1:], U_prev)
-        # hypot: libm against Python, an ulp in the norm and two in the saturated ẋ_d
-        np.testing.assert_array_max_ulp(xdot_d, tr.xdot_d[k], maxulp=2)
+        U, J, status, it, _, _, xdot_d[k] = c._kernel(tr.x0[k], tr.target[k, 1:], U_prev)
         rows.append((U, J, status, it, tr.U[k], tr.cost[k], tr.status[k], tr.iterations[k]))
+    # every step's: hypot, libm against Python, an ulp in the norm and two in the saturated ẋ_d
+    np.testing.assert_array_max_ulp(xdot_d, tr.xdot_d, maxulp=2)
     return c, rows
 
 
