@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 # Timing runs pin BLAS/OpenMP to one thread so that cells do not fight over the two cores.
 THREADS := OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 VECLIB_MAXIMUM_THREADS=1 NUMEXPR_NUM_THREADS=1
 
-.PHONY: install test test-fast bench bench-limits bench-ensemble regress regress-instructions valgrind tune figures microbench readme lint format clean
+.PHONY: install test test-fast bench bench-limits bench-ensemble regress regress-instructions gates valgrind tune figures microbench readme lint format clean
 
 install: $(STAMP)
 
@@ -29,9 +29,25 @@ test: $(STAMP)
 	$(THREADS) $(BIN)/python -m pytest -n auto; s=$$?; \
 	  if [ $$s -eq 5 ]; then echo "pytest collected no tests: failing" >&2; exit 1; fi; \
 	  test $$s -eq 0 || exit $$s
-	$(THREADS) $(BIN)/mpc-bench regress
 	$(MAKE) --no-print-directory valgrind
-	$(THREADS) $(BIN)/mpc-bench regress --counter instructions
+	$(MAKE) --no-print-directory gates
+
+# The two gates (docs/benchmark.md).  Instructions do not depend on the machine's load, so with
+# two CPUs and taskset the instruction gate counts on CPU 0, one valgrind child at a time,
+# while the time gate times on the highest CPU (where it pins itself): 72 s for both instead
+# of 48 + 38 s one after the other, and the time gate's normalised times were the same with
+# and without the counting beside it (docs/measurements.md).  Otherwise one after the other.
+ICOUNT_LOG := $(VENV)/icount-gate.log
+gates: $(STAMP)
+	@if [ "$$(nproc)" -ge 2 ] && command -v taskset >/dev/null 2>&1; then \
+	  $(THREADS) taskset -c 0 $(BIN)/mpc-bench regress --counter instructions --jobs 1 \
+	    > $(ICOUNT_LOG) 2>&1 & icount=$$!; \
+	  $(THREADS) $(BIN)/mpc-bench regress; t=$$?; \
+	  wait $$icount; i=$$?; cat $(ICOUNT_LOG); \
+	  test $$t -eq 0 && test $$i -eq 0; \
+	else \
+	  $(THREADS) $(BIN)/mpc-bench regress && $(THREADS) $(BIN)/mpc-bench regress --counter instructions; \
+	fi
 
 test-fast: $(STAMP)
 	$(THREADS) $(BIN)/python -m pytest -n auto -m "not slow"

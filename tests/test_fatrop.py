@@ -465,8 +465,10 @@ def test_fatrop_jit_plans_are_fatrops_on_scenario_states(fatrop_jit):
 
 @pytest.mark.slow
 def test_fatrop_jit_constrained_variant_is_fatrops():
-    """constraints=limits: the compiled constrained NLP reaches fatrop's optimum and slack."""
-    s = resolve({"tol": "high", "constraints": "limits"})
+    """constraints=limits: the compiled constrained NLP reaches fatrop's optimum and slack.
+    At N = 8: the property is the same at every horizon, and its build takes 9 s there
+    against 23 s at N = 16 in a fresh cache (no other test needs that library)."""
+    s = resolve({"tol": "high", "constraints": "limits", "N": 8})
     jit = build_controller("fatrop-jit", s, ROBOT)
     # the constrained NLP is another problem than the plain one: another library
     assert len(jit.jit_libraries) == 1
