@@ -32,22 +32,9 @@ test: $(STAMP)
 	$(MAKE) --no-print-directory valgrind
 	$(MAKE) --no-print-directory gates
 
-# The two gates (docs/benchmark.md).  Instructions do not depend on the machine's load, so with
-# two CPUs and taskset the instruction gate counts on CPU 0, one valgrind child at a time,
-# while the time gate times on the highest CPU (where it pins itself): 72 s for both instead
-# of 48 + 38 s one after the other, and the time gate's normalised times were the same with
-# and without the counting beside it (docs/measurements.md).  Otherwise one after the other.
-ICOUNT_LOG := $(VENV)/icount-gate.log
+# The two gates side by side where there are two CPUs (tools/gates.sh says why and how).
 gates: $(STAMP)
-	@if [ "$$(nproc)" -ge 2 ] && command -v taskset >/dev/null 2>&1; then \
-	  $(THREADS) taskset -c 0 $(BIN)/mpc-bench regress --counter instructions --jobs 1 \
-	    > $(ICOUNT_LOG) 2>&1 & icount=$$!; \
-	  $(THREADS) $(BIN)/mpc-bench regress; t=$$?; \
-	  wait $$icount; i=$$?; cat $(ICOUNT_LOG); \
-	  test $$t -eq 0 && test $$i -eq 0; \
-	else \
-	  $(THREADS) $(BIN)/mpc-bench regress && $(THREADS) $(BIN)/mpc-bench regress --counter instructions; \
-	fi
+	$(THREADS) bash tools/gates.sh $(BIN)
 
 test-fast: $(STAMP)
 	$(THREADS) $(BIN)/python -m pytest -n auto -m "not slow"

@@ -251,13 +251,21 @@ class LocalExecutor:
             max_workers=self.jobs, mp_context=mp.get_context("spawn"), initializer=_worker_init
         )
 
+    #: how long :meth:`_end_pool` waits for a terminated worker to exit [s]
+    END_WAIT_S = 5.0
+
     @staticmethod
     def _end_pool(ex) -> None:
+        """End a pool's workers now (SIGTERM), then reap them: a terminated worker that is not
+        waited for stays a zombie of this process until it exits, and is then left to init
+        (here: about 1.5 s more before the process group was gone)."""
         procs = list((getattr(ex, "_processes", None) or {}).values())
         ex.shutdown(wait=False, cancel_futures=True)
         for p in procs:
             if p.is_alive():
                 p.terminate()
+        for p in procs:
+            p.join(LocalExecutor.END_WAIT_S)
 
     def _pool(self, queue: list[CellTask], done, progress) -> bool:
         """Run ``queue`` in a pool of ``jobs`` workers, surviving the death of a worker.
