@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 # Timing runs pin BLAS/OpenMP to one thread so that cells do not fight over the two cores.
 THREADS := OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 VECLIB_MAXIMUM_THREADS=1 NUMEXPR_NUM_THREADS=1
 
-.PHONY: install test test-fast bench bench-limits bench-ensemble regress regress-instructions gates valgrind tune figures microbench readme lint format clean
+.PHONY: install test test-fast bench bench-limits bench-ensemble regress regress-instructions valgrind tune figures microbench readme lint format clean
 
 install: $(STAMP)
 
@@ -29,12 +29,9 @@ test: $(STAMP)
 	$(THREADS) $(BIN)/python -m pytest -n auto; s=$$?; \
 	  if [ $$s -eq 5 ]; then echo "pytest collected no tests: failing" >&2; exit 1; fi; \
 	  test $$s -eq 0 || exit $$s
+	$(THREADS) $(BIN)/mpc-bench regress
 	$(MAKE) --no-print-directory valgrind
-	$(MAKE) --no-print-directory gates
-
-# The two gates side by side where there are two CPUs (tools/gates.sh says why and how).
-gates: $(STAMP)
-	$(THREADS) bash tools/gates.sh $(BIN)
+	$(THREADS) $(BIN)/mpc-bench regress --counter instructions
 
 test-fast: $(STAMP)
 	$(THREADS) $(BIN)/python -m pytest -n auto -m "not slow"
