@@ -246,10 +246,9 @@ def _figures(metrics) -> list[float]:
 _PROBE = f"""
 import json
 from mpc_bench.jobs.cell import run_cell
-out = {{}}
-for label, ctrl, ov in {WELL_POSED!r}:
-    m = run_cell("fig5_singular_passes", ctrl, ov).metrics
-    out[label] = [m.closed_loop_cost, m.steer_rate_peak_cmd, m.r_min]
+{inspect.getsource(_figures)}
+out = {{label: _figures(run_cell("fig5_singular_passes", ctrl, ov).metrics)
+       for label, ctrl, ov in {WELL_POSED!r}}}
 print(json.dumps(out))
 """
 
