@@ -625,3 +625,61 @@ def test_the_calibrated_check_needs_the_baselines_cpu(tmp_path, capsys, env):
     assert "the calibrated check was not made: the baseline was measured on another CPU" in (
         capsys.readouterr().out
     )
+
+
+def _other_cpu(baseline, tmp_path, name="other_cpu.json", **change):
+    """The fixture's baseline (pmp, this CPU) as if measured on another CPU, with the entry's
+    fields in ``change`` replaced."""
+    data = json.loads(baseline.read_text())
+    data["environment"]["cpu"] = "Some Other CPU"
+    data["controllers"]["pmp"].update(change)
+    path = tmp_path / name
+    path.write_text(json.dumps(data))
+    return path
+
+
+def test_against_another_cpus_baseline_only_the_figures_are_measured(baseline, tmp_path, capsys):
+    """Neither timing check can be made against a baseline from another CPU, so the gate
+    measures no time there: two processes side by side run the closed loops, whose figures
+    decide (a changed figure still fails), and the output says the times were not measured."""
+    from mpc_bench.jobs.regress import run_gate
+
+    path = _other_cpu(baseline, tmp_path)
+    res = run_gate(["pmp"], path, 1.5, processes=2)
+    e = res.now["pmp"]
+    assert not res.timed and not res.calibrated and res.relative == {} and res.state is None
+    assert e.timed_steps == 0 and math.isnan(e.norm_time_median) and e.step_cpu_runs_s == ()
+    assert not res.failed and res.problems == {"pmp": []}
+    assert res.baseline_cpu == "Some Other CPU, 2 cores"
+    # the figures are the ones a timed measurement gives (the baseline's own)
+    base = load_baseline(baseline).controllers["pmp"]
+    assert (e.iterations, e.closed_loop_cost) == (base.iterations, base.closed_loop_cost)
+    moved = _other_cpu(baseline, tmp_path, "moved.json", iterations=base.iterations + 500)
+    assert gate("--baseline", str(moved), "--controllers", "pmp") == 1
+    out = capsys.readouterr().out
+    assert "iterations" in out and "the step times were not measured" in out
+    assert "Some Other CPU" in out
+
+
+def test_time_anyway_times_against_another_cpus_baseline_without_judging(baseline, tmp_path):
+    from mpc_bench.jobs.regress import run_gate
+
+    path = _other_cpu(baseline, tmp_path)
+    res = run_gate(["pmp"], path, 1.5, processes=1, time_anyway=True)
+    e = res.now["pmp"]
+    assert res.timed and not res.calibrated and res.relative == {}
+    assert e.timed_steps > 0 and e.norm_time_median > 0 and not res.failed
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--time-anyway", "--update"],
+        ["--time-anyway", "--add-state", "x.json"],
+        ["--time-anyway", "--counter", "instructions"],
+    ],
+)
+def test_time_anyway_outside_a_measuring_time_gate_is_one_line_exit_2(argv, tmp_path, capsys):
+    assert main(["regress", "--baseline", str(tmp_path / "b.json"), *argv]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert "--time-anyway" in line

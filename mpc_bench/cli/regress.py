@@ -66,6 +66,13 @@ def add_arguments(p) -> None:
         "baseline instead of measuring",
     )
     p.add_argument(
+        "--time-anyway",
+        action="store_true",
+        help="measure the step times even against a baseline from another CPU, where they "
+        "are shown but not judged (by default only the deterministic figures are measured "
+        "there)",
+    )
+    p.add_argument(
         "--controllers",
         default=None,
         help="comma-separated controllers (default: every available one)",
@@ -110,6 +117,11 @@ def main(args) -> int:
         raise ConfigError("--runs and --jobs belong to --counter instructions")
     path = Path(args.baseline or DEFAULT_BASELINE)
     threshold = DEFAULT_THRESHOLD if args.threshold is None else args.threshold
+    if args.time_anyway and (args.update or args.measurement or args.add_state):
+        raise ConfigError(
+            "--time-anyway belongs to a gate run that measures and judges: leave out "
+            "--update/--measurement/--add-state (they always time, or time nothing)"
+        )
     if args.add_state is not None:
         if args.update or args.measurement is not None:
             raise ConfigError(
@@ -127,6 +139,7 @@ def main(args) -> int:
         relative_threshold=args.relative_threshold,
         processes=args.processes,
         measurement=None if args.measurement is None else Path(args.measurement),
+        time_anyway=args.time_anyway,
     )
     header = ["controller", "norm time", "baseline", "ratio", "relative", "step p50 [ms]"]
     header += ["iterations"]
@@ -138,6 +151,9 @@ def main(args) -> int:
             bt, ratio, verdict = "", "", "written"
         elif b is None:
             bt, ratio, verdict = "-", "-", "FAIL: " + "; ".join(res.problems[n])
+        elif not res.timed:
+            bt, ratio = "-", "-"
+            verdict = "FAIL: " + "; ".join(res.problems[n]) if res.problems[n] else "ok"
         else:
             bt = f"{b.norm_time_median:.3f}"
             ratio = f"{e.norm_time_median / b.norm_time_median:.2f}"
@@ -145,11 +161,11 @@ def main(args) -> int:
         rows.append(
             [
                 n,
-                f"{e.norm_time_median:.3f}",
+                f"{e.norm_time_median:.3f}" if res.timed else "-",
                 bt,
                 ratio,
                 f"{res.relative[n]:.2f}" if n in res.relative else "",
-                f"{e.step_median_s * 1e3:.3f}",
+                f"{e.step_median_s * 1e3:.3f}" if res.timed else "-",
                 str(e.iterations),
                 f"{e.closed_loop_cost:.8g}" if math.isfinite(e.closed_loop_cost) else "nan",
                 verdict,
@@ -159,13 +175,20 @@ def main(args) -> int:
     if args.update:
         print(f"\nwrote baseline {path} ({len(res.now)} controllers, {res.elapsed_s:.1f} s)")
         return 0
-    if not res.calibrated:
+    if not res.timed:
+        print(
+            f"\nthe step times were not measured: the baseline was measured on another CPU "
+            f"({res.baseline_cpu}), and both timing checks need the baseline's CPU; the "
+            "deterministic figures decide (`--time-anyway` measures the times, shown and not "
+            "judged)"
+        )
+    elif not res.calibrated:
         print(
             "\nthe calibrated check was not made: the baseline was measured on another CPU "
             "(or does not name its CPU) or on other BLAS kernels (OPENBLAS_CORETYPE); the "
             "deterministic figures decide"
         )
-    if not res.relative:
+    if res.timed and not res.relative:
         alone = "the calibrated check alone decides" if res.calibrated else "nor this one"
         print(
             "\nthe cross-normalised check was not made (a baseline from another CPU, or fewer "
@@ -214,6 +237,7 @@ def _instructions(args) -> int:
         ("--measurement", args.measurement is not None),
         ("--relative-threshold", args.relative_threshold != DEFAULT_RELATIVE_THRESHOLD),
         ("--processes", args.processes != PROCESSES),
+        ("--time-anyway", args.time_anyway),
     ]
     given = [o for o, on in timing_only if on]
     if given:

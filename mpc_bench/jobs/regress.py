@@ -51,6 +51,12 @@ compiled tier (:data:`COMPILED`) also ``name[c]`` (``backend=c``) where a C comp
    writes one, :func:`add_state` adds another measured into a file), and a run is compared
    with the state whose calibration speed is nearest to its own (:func:`nearest_state`).
 
+7. **where the times are judged**: both checks need a baseline from this CPU (step 4).
+   Against one from another CPU (:func:`same_machine`) no time could be judged, so none is
+   measured: :func:`figure_processes` runs the closed loops in two fresh processes side by
+   side, and their deterministic figures (which must agree) decide; ``time_anyway`` (the
+   CLI's ``--time-anyway``) measures the times anyway, shown and not judged.
+
 Thresholds (what CI runs with): :data:`DEFAULT_THRESHOLD` = 1.5 for the calibrated check, whose
 spread (calibrated ratios 0.86-1.22 on unchanged code) rules out anything near 1.2;
 :data:`DEFAULT_RELATIVE_THRESHOLD` = 1.15 for the cross-normalised one.  On the quiet machine,
@@ -270,20 +276,50 @@ class _Entry:
     cal: list[float]  #: calibration-unit CPU times [s]
 
 
+@dataclass(frozen=True)
+class _Loop:
+    """The closed loop of one entry: the states to replay and its deterministic figures."""
+
+    states: np.ndarray
+    targets: list[tuple[float, float]]
+    figures: dict[str, Any]
+
+
+def _closed_loop(name: str) -> _Loop:
+    """The closed loop of one entry on the workload scenario (no gaps, the entry's backend)."""
+    from ..sim.scenario import load_scenario
+    from .cell import run_cell
+
+    controller, backend = split_entry(name)
+    outcome = run_cell(
+        load_scenario(WORKLOAD_SCENARIO), controller, {"gap_every": 0, **backend}, keep_steps=True
+    )
+    tr, m = outcome.trace, outcome.metrics
+    return _Loop(
+        states=tr.x0[::STATE_STRIDE].copy(),
+        targets=[(float(p), float(q)) for p, q in tr.target[::STATE_STRIDE, 1:]],
+        figures={
+            "iterations": int(np.sum(tr.iterations)),
+            "closed_loop_cost": float(m.closed_loop_cost),
+            "reach_times_s": tuple(m.reach_times_s),
+            "success": bool(m.success),
+        },
+    )
+
+
 def _prepare(name: str, slowdown: Slowdown | None) -> _Entry:
-    """The closed loop of one entry (its deterministic figures and the states to replay)."""
+    """The closed loop of one entry (its deterministic figures and the states to replay) and
+    the controller that replays them."""
     from ..controllers import build_controller
     from ..model.robot import load_undercarriage
     from ..sim.scenario import load_scenario
-    from .cell import run_cell, run_settings
+    from .cell import run_settings
 
+    loop = _closed_loop(name)
     sc = load_scenario(WORKLOAD_SCENARIO)
     controller, backend = split_entry(name)
-    overrides = {"gap_every": 0, **backend}
-    outcome = run_cell(sc, controller, overrides, keep_steps=True)  # replays its states
-    tr = outcome.trace
-    m = outcome.metrics
-    ctrl = build_controller(controller, run_settings(sc, overrides), load_undercarriage(sc.robot))
+    settings = run_settings(sc, {"gap_every": 0, **backend})
+    ctrl = build_controller(controller, settings, load_undercarriage(sc.robot))
     if slowdown is not None:
         _with_slowdown(ctrl, slowdown)
     unit = calibration_unit
@@ -294,15 +330,10 @@ def _prepare(name: str, slowdown: Slowdown | None) -> _Entry:
     return _Entry(
         name=name,
         ctrl=ctrl,
-        states=tr.x0[::STATE_STRIDE].copy(),
-        targets=[(float(p), float(q)) for p, q in tr.target[::STATE_STRIDE, 1:]],
+        states=loop.states,
+        targets=loop.targets,
         unit=unit,
-        figures={
-            "iterations": int(np.sum(tr.iterations)),
-            "closed_loop_cost": float(m.closed_loop_cost),
-            "reach_times_s": tuple(m.reach_times_s),
-            "success": bool(m.success),
-        },
+        figures=loop.figures,
         per_round=[],
         steps=[],
         cal=[],
@@ -406,14 +437,11 @@ def combine_runs(
     (the same code on the same machine must reproduce them)."""
     import dataclasses
 
-    out, differ = {}, []
+    out = {}
     for n in runs[0]:
         es = [r[n] for r in runs]
-        first = es[0]
-        if any(any(getattr(e, f) != getattr(first, f) for f in _FIGURES) for e in es[1:]):
-            differ.append(n)
         out[n] = dataclasses.replace(
-            first,
+            es[0],
             norm_time_median=statistics.median(e.norm_time_median for e in es),
             step_cpu_s=statistics.median(e.step_cpu_s for e in es),
             step_cpu_runs_s=tuple(e.step_cpu_s for e in es),
@@ -422,7 +450,71 @@ def combine_runs(
             calibration_runs_s=tuple(e.calibration_median_s for e in es),
             timed_steps=sum(e.timed_steps for e in es),
         )
-    return out, differ
+    return out, differing(runs)
+
+
+def differing(runs: list[dict[str, BaselineEntry]]) -> list[str]:
+    """The entries whose deterministic figures differ between the runs of several processes
+    (the same code on the same machine must reproduce them)."""
+    first = runs[0]
+    return [
+        n
+        for n, e in first.items()
+        if any(any(getattr(r[n], f) != getattr(e, f) for f in _FIGURES) for r in runs[1:])
+    ]
+
+
+#: processes that run the closed loops side by side when the times are not measured
+#: (:func:`figure_processes`): two, so the figures are still checked to reproduce
+FIGURE_PROCESSES = 2
+
+
+def measure_figures(names: list[str]) -> dict[str, BaselineEntry]:
+    """The deterministic figures of every entry, nothing timed: the timing fields are NaN
+    and ``timed_steps`` is 0 (the gate on a CPU its baseline was not measured on, where no
+    time could be judged; module docstring, step 7)."""
+    nan = math.nan
+    out = {}
+    for n in names:
+        loop = _closed_loop(n)
+        out[n] = BaselineEntry(
+            norm_time_median=nan,
+            step_cpu_s=nan,
+            step_cpu_runs_s=(),
+            step_median_s=nan,
+            calibration_median_s=nan,
+            timed_steps=0,
+            **loop.figures,
+        )
+    return out
+
+
+def figure_processes(
+    names: list[str], processes: int = FIGURE_PROCESSES
+) -> tuple[dict[str, BaselineEntry], list[str]]:
+    """:func:`measure_figures` in ``min(processes, 2)`` fresh processes side by side (nothing
+    is timed, so they may share the machine), combined like :func:`measure_processes`:
+    (entries, the entries whose figures differed between the processes)."""
+    if int(processes) != processes or processes < 1:
+        raise ConfigError(f"--processes {processes} must be an integer >= 1")
+    k = min(int(processes), FIGURE_PROCESSES)
+    if k == 1:
+        return measure_figures(names), []
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from .executor import LocalExecutor, _worker_init
+
+    ex = ProcessPoolExecutor(max_workers=k, mp_context=mp.get_context("spawn"),
+                             initializer=_worker_init)  # fmt: skip
+    try:
+        futs = [ex.submit(measure_figures, names) for _ in range(k)]
+        runs = [f.result() for f in futs]
+    except BaseException:
+        LocalExecutor._end_pool(ex)
+        raise
+    ex.shutdown(wait=True)
+    return runs[0], differing(runs)
 
 
 def tier(entry: str) -> str:
@@ -973,6 +1065,11 @@ class GateResult:
     state: tuple[int, int, float] | None = None
     #: whether the calibrated check was made (the baseline's BLAS kernels are this run's)
     calibrated: bool = True
+    #: whether the step times were measured (not on a CPU the baseline was not measured on,
+    #: where neither check could judge them, unless ``time_anyway``)
+    timed: bool = True
+    #: the baseline's CPU and core count when the times were not measured (for the message)
+    baseline_cpu: str = ""
 
     @property
     def failed(self) -> bool:
@@ -1019,6 +1116,21 @@ def add_state(baseline: Path, measurement: Path) -> Baseline:
     return load_baseline(baseline)
 
 
+def _judge_figures(
+    now: dict[str, BaselineEntry], differ: list[str], base: Baseline, elapsed: float
+) -> GateResult:
+    """The verdict on the deterministic figures alone (the times were not measured; every
+    entry is in the baseline, :func:`check_covers`)."""
+    problems = {}
+    for n, e in now.items():
+        problems[n] = figure_problems(e, base.controllers[n])
+        if n in differ:
+            problems[n].append("deterministic figures differ between the measuring processes")
+    env = base.environment
+    cpu = f"{env.get('cpu') or 'an unnamed CPU'}, {env.get('cores') or '?'} cores"
+    return GateResult(now, base.controllers, problems, elapsed, {}, None, False, False, cpu)
+
+
 def run_gate(
     names: list[str],
     baseline: Path,
@@ -1029,10 +1141,15 @@ def run_gate(
     relative_threshold: float = DEFAULT_RELATIVE_THRESHOLD,
     processes: int = PROCESSES,
     measurement: Path | None = None,
+    time_anyway: bool = False,
 ) -> GateResult:
     """Measure the workload of every controller in ``processes`` processes and compare (or
     with ``update``, rewrite).  With ``measurement`` (a file ``--update`` wrote) nothing is
     measured: that run is judged against ``baseline``.
+
+    Against a baseline measured on another CPU (:func:`same_machine`) neither timing check
+    can be made, so only the deterministic figures are measured (:func:`figure_processes`),
+    unless ``time_anyway`` (the times are then shown, not judged).
 
     The run is compared with the baseline's state nearest to it in the machine's speed
     (:func:`nearest_state`)."""
@@ -1057,10 +1174,15 @@ def run_gate(
                 f"baseline {baseline} has, so the gate fails; {REMEASURE}"
             )
     else:
+        env = atomic.environment()
         if base is not None:
             check_covers(base, names, baseline)  # fail closed before minutes of measuring
-        now, differ = measure_processes(names, slowdown or {}, processes)
-        env = atomic.environment()
+        if base is None or time_anyway or same_machine(base.environment, env):
+            now, differ = measure_processes(names, slowdown or {}, processes)
+        else:  # no time could be judged: the figures alone, side by side
+            now, differ = figure_processes(names, processes)
+            assert base is not None
+            return _judge_figures(now, differ, base, time.perf_counter() - t0)
     elapsed = time.perf_counter() - t0
     if update and differ:
         raise GateFailed(
