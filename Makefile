@@ -10,9 +10,15 @@ THREADS := OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 VECLIB_MAX
 
 install: $(STAMP)
 
-# uv (from PyPI, into .venv) installs the project and its ~95 packages in about 15 s where pip
-# took 90 s on a fresh 2-core machine (it unpacks in parallel and compiles no bytecode up front);
-# it resolves the same versions from the same index.  `make INSTALLER=pip test` uses pip alone.
+# uv (from PyPI, into .venv) installs the project and its ~95 packages in about 40 s where pip
+# took 90 s on a fresh 2-core machine; it resolves the same versions from the same index.
+# `make INSTALLER=pip test` uses pip alone.  Both write the packages' bytecode (.pyc) at
+# install, as pip does by default: where PYTHONDONTWRITEBYTECODE is set no process writes it
+# later, and every one of the suite's Python processes compiled numpy, scipy, casadi and
+# matplotlib from source again (a process-heavy part of the suite took 93 s instead of 47 s).
+# `make test` and `make bench` compile the project's own modules the same way (compileall
+# skips those that are up to date, so an edited module is compiled once, not in every process).
+BYTECODE = $(BIN)/python -m compileall -q -j 0 mpc_bench
 INSTALLER ?= uv
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -21,11 +27,12 @@ ifeq ($(INSTALLER),pip)
 	$(BIN)/python -m pip install --quiet -e ".[dev]"
 else
 	$(BIN)/python -m pip install --quiet "uv>=0.5"
-	$(BIN)/uv pip install --quiet --python $(BIN)/python -e ".[dev]"
+	$(BIN)/uv pip install --quiet --compile-bytecode --python $(BIN)/python -e ".[dev]"
 endif
 	touch $(STAMP)
 
 test: $(STAMP)
+	$(BYTECODE)
 	$(THREADS) $(BIN)/python -m pytest -n auto; s=$$?; \
 	  if [ $$s -eq 5 ]; then echo "pytest collected no tests: failing" >&2; exit 1; fi; \
 	  test $$s -eq 0 || exit $$s
@@ -37,6 +44,7 @@ test-fast: $(STAMP)
 	$(THREADS) $(BIN)/python -m pytest -n auto -m "not slow"
 
 bench: $(STAMP)
+	$(BYTECODE)
 	$(THREADS) $(BIN)/mpc-bench bench --out results
 
 # The constrained variant: potentials only vs limits only vs both, and the QP backends on the
