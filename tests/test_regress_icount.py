@@ -190,3 +190,58 @@ def test_microbench_instructions_per_step_and_iteration():
         )
     if len(rows) == 2:  # the compiled step executes far fewer instructions than numpy's
         assert rows[1].instructions_per_step < rows[0].instructions_per_step / 3
+
+
+@pytest.mark.slow
+@needs_valgrind
+def test_a_failing_job_is_one_line_and_the_others_of_its_batch_count():
+    counter = ic.start_counter()
+    good = ic.record_states("pf")
+    bad = ic.ReplayStates(((0.0,),) * len(good.x0), good.target)  # a malformed state
+    jobs = [
+        ic.Job("pf", good),
+        ic.Job("pf", bad),
+        ic.Job("no-such-entry", good),
+        ic.Job("pf", good),
+    ]
+    res = counter.run(jobs, 2)
+    assert [type(r) for r in res] == [ic.ChildCount, ic.ChildFailed, ic.ChildFailed, ic.ChildCount]
+    for r in res[1:3]:
+        (line,) = str(r).splitlines()
+        assert line.startswith(("pf: the valgrind child failed", "no-such-entry: the valgrind"))
+        assert "Traceback" not in line
+    assert "no-such-entry" in str(res[2])  # the child's own last line: what went wrong
+    assert res[0].key == res[3].key == counter.key and res[0].steps == ic.REPLAY_STATES - 1
+    assert counter.alive  # the zygote serves the next batch
+    (probe,) = counter.run([ic.Job(None)])
+    assert isinstance(probe, ic.ChildCount) and probe.key == counter.key
+
+
+@pytest.mark.slow
+@needs_valgrind
+def test_a_count_does_not_depend_on_its_place_in_the_batch():
+    counter = ic.start_counter()
+    pf, rti = ic.record_states("pf"), ic.record_states("sqp-rti")
+    # pf forked first (beside sqp-rti), then after a child ended, then alone in a later batch
+    first = counter.run([ic.Job("pf", pf), ic.Job("sqp-rti", rti), ic.Job("pf", pf)], 2)
+    (later,) = counter.run([ic.Job("pf", pf)], 2)
+    per = [r.instructions / r.steps for r in (first[0], first[2], later)]  # type: ignore[union-attr]
+    # the documented spread of unchanged gate runs (docs/benchmark.md) is 1e-3 at most
+    assert max(per) / min(per) < 1.001, per
+
+
+@pytest.mark.slow
+@needs_valgrind
+def test_a_dead_zygote_is_one_line_per_job_and_start_counter_starts_another():
+    import os
+    import signal
+
+    counter = ic.start_counter()
+    pid = counter._proc.pid
+    os.killpg(pid, signal.SIGKILL)
+    res = counter.run([ic.Job("pf", ic.record_states("pf")), ic.Job("pf", None)])
+    assert [type(r) for r in res] == [ic.ChildFailed, ic.ChildFailed]
+    assert all("the valgrind zygote" in str(r) for r in res)
+    assert not counter.alive
+    again = ic.start_counter()
+    assert again is not counter and again.alive and again.key == counter.key

@@ -14,19 +14,29 @@ but the JIT twins, :data:`LEFT_OUT`):
    states, recorded once by ``--update`` and stored in the baseline (:class:`ReplayStates`), so
    a count changes with the code only, never with a rounding-sensitive closed loop (fixed-step
    ``pmp`` draws another trajectory under another CPU's BLAS kernels).
-2. **replay** in a child process (:func:`child_main`) under
-   ``valgrind --tool=callgrind --instr-atstart=no --collect-atstart=no``: it builds the
-   controller, replays every state once uncounted (lazy imports, first-call paths), resets it
-   and steps it through the first state (imports, builds and that step are not counted), then
-   switches instrumentation and collection on with
-   callgrind's client requests (a three-line C shim compiled by the project's toolchain,
-   :data:`SHIM_C`), steps through the other ``REPLAY_STATES - 1`` states with the warm start
-   of the closed loop, and switches them off.  Valgrind 3.19's cachegrind has no client
-   requests (``CACHEGRIND_START_INSTRUMENTATION`` came with 3.22) and would need the
-   subtraction of two runs; callgrind without cache simulation counts the same instructions
-   (``Ir``) of exactly the region, and leaving the set-up uninstrumented makes it fast.
-   The child runs in ``/`` with a fixed, minimal environment (:func:`child_env`:
-   ``PYTHONHASHSEED=0``, one BLAS/OpenMP thread) and the garbage collector off while counting.
+2. **replay** in a child process (:func:`child_main`) forked by a **zygote**
+   (:func:`zygote_main`): one process per counter (:class:`Counter`, :func:`start_counter`)
+   under ``valgrind --tool=callgrind --instr-atstart=no --collect-atstart=no``, which imports
+   numpy, the shim, casadi and the controllers' modules once, uninstrumented (about 4.5 s
+   under valgrind, which every child paid when each was its own valgrind process), and then
+   forks one child per job of a batch (JSON lines on its stdin; at most ``--jobs`` alive at a
+   time).  The child builds the controller, replays every state once uncounted (lazy imports,
+   first-call paths), resets it and steps it through the first state (the build and that
+   step are not counted), then switches instrumentation and collection on with callgrind's
+   client requests (a three-line C shim compiled by the project's toolchain, :data:`SHIM_C`;
+   ``CALLGRIND_ZERO_STATS`` drops whatever the zygote carried), steps through the other
+   ``REPLAY_STATES - 1`` states with the warm start of the closed loop, switches them off
+   and leaves with ``os._exit``: callgrind writes ``callgrind.out.<pid>``, whose ``totals:``
+   are exactly the counted region.  Valgrind 3.19's cachegrind has no client requests
+   (``CACHEGRIND_START_INSTRUMENTATION`` came with 3.22) and would need the subtraction of
+   two runs; callgrind without cache simulation counts the same instructions (``Ir``).  The
+   zygote runs in ``/`` with a fixed, minimal environment (:func:`child_env`:
+   ``PYTHONHASHSEED=0``, one BLAS/OpenMP thread); it does the same between any two forks
+   (each child reads its own spec), so a job's count does not depend on its place in the
+   batch nor on the batches before it; the garbage collector is off while counting.  A child
+   that fails (an exception, a signal, no report, no ``totals:``) or runs over
+   :data:`CHILD_TIMEOUT_S` (its own alarm) is one line for its entry; a zygote that dies is
+   one line for every entry it had not finished.
 3. **key** (:class:`CountKey`): what changes the counts, measured *inside* the valgrind child
    (valgrind emulates its own CPU: no AVX-512, so numpy dispatches as on an AVX2 machine, and
    OpenBLAS picks its kernels from the emulated CPU): architecture, BLAS library and core type
@@ -34,7 +44,8 @@ but the JIT twins, :data:`LEFT_OUT`):
    compiler and valgrind versions.  A baseline holds counts for one or more keys
    (:class:`KeyedCounts`); a run is judged against its own key's counts only.  A probe child
    (one numpy work unit, :func:`work_unit`) reads the key first, so a run on an unknown key is
-   refused in one line ("not judged") before minutes of counting.
+   refused in one line ("not judged") before any entry is counted (the probe is the zygote's
+   first batch).
 4. **verdict**: an entry fails when its instructions per step exceed the baseline's ×
    ``--threshold`` (:data:`DEFAULT_THRESHOLD`), or when its child failed (one line).
 
@@ -47,7 +58,7 @@ execute, not time (a sleep executes no instructions).  Never set it otherwise.
 
 from __future__ import annotations
 
-import concurrent.futures
+import atexit
 import dataclasses
 import json
 import math
@@ -62,7 +73,7 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 
@@ -294,7 +305,7 @@ def _measured_key_fields() -> dict[str, Any]:
 
 
 def child_main(spec_path: str, out_path: str) -> int:
-    """The child's work (method, step 2); run under valgrind by :func:`_run_child`.
+    """One job's work (method, step 2), in a child forked by the zygote (:func:`zygote_main`).
 
     ``spec`` holds ``entry`` (a gate entry, or null for the probe), ``shim``, ``x0``,
     ``target`` and ``extra_units`` (the test hook).  Writes the key fields, the counted steps
@@ -355,14 +366,13 @@ def child_main(spec_path: str, out_path: str) -> int:
     return 0
 
 
-#: callgrind's total of the run (the file's ``summary:`` header line reads 0 with collection off)
 def child_env() -> dict[str, str]:
-    """The child's whole environment: :data:`CHILD_ENV`, this checkout on ``PYTHONPATH`` and
-    only the variables of :data:`PASSED` that are set.  Nothing else of the caller's: the
-    environment is copied onto the child's stack and into ``os.environ``, so its size shifts
-    where things land in memory, and with it the instructions of address- and
-    alignment-dependent code (about 1e-3 of a step between two shells); the child also runs
-    in ``/``, which ``python -m`` puts on ``sys.path``."""
+    """The zygote's whole environment (its children inherit it): :data:`CHILD_ENV`, this
+    checkout on ``PYTHONPATH`` and only the variables of :data:`PASSED` that are set.  Nothing
+    else of the caller's: the environment is copied onto the process's stack and into
+    ``os.environ``, so its size shifts where things land in memory, and with it the
+    instructions of address- and alignment-dependent code (about 1e-3 of a step between two
+    shells); the zygote also runs in ``/``, which ``python -m`` puts on ``sys.path``."""
     import mpc_bench
 
     root = str(Path(mpc_bench.__file__).resolve().parent.parent)
@@ -372,79 +382,162 @@ def child_env() -> dict[str, str]:
     return env
 
 
+# ----------------------------------------------------------------------------- the zygote
+#: what the zygote imports once so that its children need not (a module missing here is
+#: imported by the child's uncounted round instead: it costs time, never counts)
+ZYGOTE_IMPORTS = (
+    "casadi",
+    "threadpoolctl",
+    "tomllib",
+    "mpc_bench.controllers",
+    "mpc_bench.controllers.base",
+    "mpc_bench.model.robot",
+    "mpc_bench.model.reference",
+    "mpc_bench.sim.scenario",
+    "mpc_bench.jobs.cell",
+    "mpc_bench.jobs.regress",
+    "mpc_bench.codegen.hand_core",
+    "mpc_bench.codegen.pmp_hand",
+    "mpc_bench.codegen.sqp_hand",
+)
+
+
+def zygote_main(shim_path: str) -> int:
+    """The fork server under valgrind (method, step 2): imports what the jobs need once, with
+    instrumentation and collection off, then serves batches, one JSON line each on stdin:
+    ``{"jobs": [{"spec", "out", "log"}, ...], "parallel": P}``.  Every job runs in a child
+    forked from here (at most ``P`` alive at a time), which does :func:`child_main` and leaves
+    with ``os._exit`` (callgrind writes ``callgrind.out.<pid>`` then, whose ``totals:`` are the
+    counted region).  Writes ``{"job": i, "pid", "status"}`` per finished child (``status``
+    as :func:`os.waitpid` gives it) and ``{"done": true}`` per batch to stdout; EOF: exit 0.
+
+    The zygote's work between two forks is the same for every job (the batch is parsed
+    first, each child reads its own spec), so that a job's count does not depend on its place
+    in the batch.  No threads here: the children are forked."""
+    import ctypes
+    import importlib
+
+    from ..errors import MpcBenchError
+
+    ctypes.CDLL(shim_path)
+    for mod in ZYGOTE_IMPORTS:
+        try:
+            importlib.import_module(mod)
+        except ImportError:
+            pass  # an optional backend missing: its entries fail in their own child
+    from ..controllers import builtin_controller_names, get_controller
+
+    for name in builtin_controller_names():
+        try:
+            get_controller(name)
+        except MpcBenchError:
+            pass
+    _measured_key_fields()  # the package metadata, read once (cached per process)
+    stdin = sys.stdin.buffer
+    while True:
+        line = stdin.readline()
+        if not line:
+            return 0
+        batch = json.loads(line)
+        jobs = [(str(j["spec"]), str(j["out"]), str(j["log"])) for j in batch["jobs"]]
+        parallel = max(1, int(batch["parallel"]))
+        del line, batch
+        running: dict[int, int] = {}  # pid -> job index
+        nxt = 0
+        while nxt < len(jobs) or running:
+            while nxt < len(jobs) and len(running) < parallel:
+                try:
+                    pid = os.fork()
+                except OSError as exc:
+                    _say({"job": nxt, "error": f"fork failed ({exc})"})
+                    nxt += 1
+                    continue
+                if pid == 0:
+                    _forked_child(*jobs[nxt])
+                running[pid] = nxt
+                nxt += 1
+            if running:
+                pid, status = os.waitpid(-1, 0)
+                if pid in running:
+                    _say({"job": running.pop(pid), "pid": pid, "status": status})
+        _say({"done": True})
+
+
+def _say(msg: dict[str, Any]) -> None:
+    """One line to the parent, unbuffered (a forked child inherits no pending output)."""
+    data = (json.dumps(msg) + "\n").encode()
+    while data:
+        data = data[os.write(1, data) :]
+
+
+def _forked_child(spec_path: str, out_path: str, log_path: str) -> NoReturn:
+    """One job in a child of the zygote: stdout and stderr to its log, stdin closed, an alarm
+    after :data:`CHILD_TIMEOUT_S` (SIGALRM ends it: over time), then :func:`child_main`."""
+    import signal
+    import traceback
+
+    status = 1
+    try:
+        fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        os.dup2(fd, 1)
+        os.dup2(fd, 2)
+        os.close(fd)
+        fd = os.open(os.devnull, os.O_RDONLY)
+        os.dup2(fd, 0)
+        os.close(fd)
+        signal.alarm(math.ceil(CHILD_TIMEOUT_S))
+        status = child_main(spec_path, out_path)
+    except BaseException:  # the child never returns into the zygote's loop
+        traceback.print_exc()
+        status = 1
+    finally:
+        try:
+            sys.stdout.flush()
+            sys.stderr.flush()
+        finally:
+            os._exit(status)
+
+
+#: callgrind's total of the run (the file's ``summary:`` header line reads 0 with collection off)
 _TOTALS = re.compile(r"^totals:\s+(\d+)", re.MULTILINE)
-
-
-def _run_child(
-    entry: str | None, shim: Path, states: ReplayStates | None, extra_units: int, static: dict
-) -> ChildCount:
-    """One valgrind child; :class:`ChildFailed` with one line if it fails."""
-    with tempfile.TemporaryDirectory(prefix="mpc-bench-icount.") as d:
-        spec, out = Path(d) / "spec.json", Path(d) / "out.json"
-        cg, log = Path(d) / "callgrind.out", Path(d) / "valgrind.log"
-        spec.write_text(
-            json.dumps(
-                {
-                    "entry": entry,
-                    "shim": str(shim),
-                    "x0": [] if states is None else [list(x) for x in states.x0],
-                    "target": [] if states is None else [list(t) for t in states.target],
-                    "extra_units": extra_units,
-                }
-            ),
-            encoding="utf-8",
-        )
-        env = child_env()
-        argv = [
-            "valgrind",
-            "--tool=callgrind",
-            "--instr-atstart=no",
-            "--collect-atstart=no",
-            f"--callgrind-out-file={cg}",
-            f"--log-file={log}",
-            sys.executable,
-            "-m",
-            "mpc_bench.jobs.regress_icount",
-            str(spec),
-            str(out),
-        ]
-        name = entry or PROBE
-        try:
-            proc = subprocess.run(
-                argv,
-                env=env,
-                cwd="/",
-                capture_output=True,
-                text=True,
-                timeout=CHILD_TIMEOUT_S,
-                check=False,
-            )
-        except subprocess.TimeoutExpired:
-            raise ChildFailed(
-                f"{name}: the valgrind child ran over {CHILD_TIMEOUT_S:.0f} s"
-            ) from None
-        except OSError as exc:
-            raise ChildFailed(f"{name}: valgrind did not start ({exc})") from None
-        if proc.returncode != 0 or not out.is_file():
-            lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
-            why = lines[-1] if lines else f"exit status {proc.returncode}"
-            raise ChildFailed(f"{name}: the valgrind child failed ({why})")
-        text = cg.read_text(encoding="utf-8", errors="replace") if cg.is_file() else ""
-        totals = _TOTALS.findall(text)
-        if not totals:
-            raise ChildFailed(f"{name}: callgrind wrote no instruction total ({cg.name})")
-        from ..store.records import RecordError, read_value
-
-        data = json.loads(out.read_text(encoding="utf-8"))
-        try:
-            key = read_value(CountKey, {**data["key"], **static}, "child", "key")
-        except (RecordError, KeyError, TypeError) as exc:
-            raise ChildFailed(f"{name}: the child's report is malformed ({exc})") from None
-        return ChildCount(key, int(totals[-1]), int(data["steps"]), int(data["iterations"]))
 
 
 class ChildFailed(Exception):
     """One line: which child failed and why (recorded per entry, never a traceback)."""
+
+
+@dataclass(frozen=True)
+class Job:
+    """One job of a batch: ``entry`` (None: the probe) replaying ``states``."""
+
+    entry: str | None
+    states: ReplayStates | None = None
+    extra_units: int = 0
+
+    @property
+    def name(self) -> str:
+        return self.entry or PROBE
+
+
+def _exit_text(code: int) -> str:
+    """``exit status N`` or ``killed by SIGNAME`` for a return code (negative: a signal)."""
+    import signal
+
+    if code >= 0:
+        return f"exit status {code}"
+    try:
+        return f"killed by {signal.Signals(-code).name}"
+    except ValueError:
+        return f"killed by signal {-code}"
+
+
+def _last_line(path: Path) -> str:
+    try:
+        text = path.read_text(encoding="utf-8", errors="replace")
+    except OSError:
+        return ""
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    return lines[-1] if lines else ""
 
 
 # ----------------------------------------------------------------------------- the baseline
@@ -505,35 +598,269 @@ def record_states(name: str) -> ReplayStates:
 
 
 # ----------------------------------------------------------------------------- counting
-@dataclass(frozen=True)
+#: how long the parent waits for the zygote's next line before it kills it (a child's own
+#: alarm ends it after CHILD_TIMEOUT_S; this covers a zygote that hangs)
+_LINE_TIMEOUT_S = CHILD_TIMEOUT_S + 120.0
+
+
 class Counter:
-    """Ready to count: the shim, the parent-side key fields and the probe's key and unit."""
+    """Ready to count: the shim, the parent-side key fields, the probe's key and unit, and the
+    zygote (one valgrind process, :func:`zygote_main`) that forks every counting child."""
 
-    shim: Path
-    static: dict[str, str]  #: the key's fields read outside valgrind (compiler, valgrind)
-    key: CountKey
-    unit_instructions: float  #: instructions per :func:`work_unit` call
+    def __init__(self, shim: Path, static: dict[str, str]) -> None:
+        self.shim = shim
+        self.static = static  #: the key's fields read outside valgrind (compiler, valgrind)
+        self._dir = Path(tempfile.mkdtemp(prefix="mpc-bench-icount."))
+        self._batches = 0
+        self._buf = b""
+        self._proc: subprocess.Popen[bytes] | None = None
+        argv = [
+            "valgrind",
+            "--tool=callgrind",
+            "--instr-atstart=no",
+            "--collect-atstart=no",
+            f"--callgrind-out-file={self._dir / 'callgrind.out.%p'}",
+            f"--log-file={self._dir / 'valgrind.log.%p'}",
+            sys.executable,
+            "-m",
+            "mpc_bench.jobs.regress_icount",
+            "--zygote",
+            str(shim),
+        ]
+        try:
+            with open(self._dir / "zygote.stderr", "wb") as err:
+                self._proc = subprocess.Popen(
+                    argv,
+                    env=child_env(),
+                    cwd="/",
+                    stdin=subprocess.PIPE,
+                    stdout=subprocess.PIPE,
+                    stderr=err,
+                    start_new_session=True,  # its own process group: killed whole
+                )
+        except OSError as exc:
+            self.close()
+            raise ChildFailed(f"{PROBE}: valgrind did not start ({exc})") from None
+        probe = self.run([Job(None)])[0]
+        if isinstance(probe, ChildFailed):
+            self.close()
+            raise probe
+        self.key: CountKey = probe.key
+        #: instructions per :func:`work_unit` call
+        self.unit_instructions: float = probe.instructions / probe.steps
+
+    @property
+    def alive(self) -> bool:
+        return self._proc is not None and self._proc.poll() is None
+
+    def close(self) -> None:
+        """End the zygote (EOF on its stdin: it exits between batches; killed with its
+        children if it does not within 30 s) and remove its files."""
+        proc, self._proc = self._proc, None
+        if proc is not None:
+            try:
+                if proc.stdin is not None:
+                    proc.stdin.close()
+            except OSError:
+                pass
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                _kill(proc)
+            except BaseException:  # Ctrl-C while waiting
+                _kill(proc)
+                raise
+            finally:
+                if proc.stdout is not None:
+                    proc.stdout.close()
+                shutil.rmtree(self._dir, ignore_errors=True)
+        else:
+            shutil.rmtree(self._dir, ignore_errors=True)
+
+    def run(self, jobs: list[Job], parallel: int = 1) -> list[ChildCount | ChildFailed]:
+        """Count ``jobs`` in one batch, ``parallel`` children at a time: per job its count,
+        or :class:`ChildFailed` (one line).  Any exception here (Ctrl-C) kills the zygote."""
+        try:
+            return self._run(jobs, parallel)
+        except BaseException:
+            if self._proc is not None:
+                _kill(self._proc)
+            self.close()
+            raise
+
+    def _run(self, jobs: list[Job], parallel: int) -> list[ChildCount | ChildFailed]:
+        self._batches += 1
+        paths = []
+        for i, job in enumerate(jobs):
+            stem = self._dir / f"b{self._batches}-j{i}"
+            spec, out, log = (Path(f"{stem}.{s}") for s in ("spec.json", "out.json", "log"))
+            spec.write_text(
+                json.dumps(
+                    {
+                        "entry": job.entry,
+                        "shim": str(self.shim),
+                        "x0": [] if job.states is None else [list(x) for x in job.states.x0],
+                        "target": []
+                        if job.states is None
+                        else [list(t) for t in job.states.target],
+                        "extra_units": job.extra_units,
+                    }
+                ),
+                encoding="utf-8",
+            )
+            paths.append((spec, out, log))
+        results: list[ChildCount | ChildFailed | None] = [None] * len(jobs)
+        batch = {"jobs": [{"spec": str(s), "out": str(o), "log": str(g)} for s, o, g in paths]}
+        why = self._send({**batch, "parallel": max(1, parallel)})
+        while why is None:
+            msg, why = self._receive()
+            if msg is None:
+                break
+            if msg.get("done"):
+                break
+            i = int(msg["job"])
+            if "error" in msg:
+                results[i] = ChildFailed(f"{jobs[i].name}: {msg['error']}")
+            else:
+                spec, out, log = paths[i]
+                results[i] = self._collect(
+                    jobs[i].name, int(msg["pid"]), int(msg["status"]), out, log
+                )
+        for i, (spec, out, log) in enumerate(paths):
+            for p in (spec, out, log):
+                p.unlink(missing_ok=True)
+            if results[i] is None:
+                results[i] = ChildFailed(f"{jobs[i].name}: {why or 'the zygote reported nothing'}")
+        return [r for r in results if r is not None]
+
+    def _send(self, msg: dict[str, Any]) -> str | None:
+        proc = self._proc
+        if proc is None or proc.stdin is None:
+            return "the valgrind zygote is not running"
+        try:
+            proc.stdin.write((json.dumps(msg) + "\n").encode())
+            proc.stdin.flush()
+        except OSError:
+            return self._died()
+        return None
+
+    def _receive(self) -> tuple[dict[str, Any] | None, str | None]:
+        """The zygote's next line, or (None, why it ended)."""
+        import select
+
+        proc = self._proc
+        assert proc is not None and proc.stdout is not None
+        fd = proc.stdout.fileno()
+        deadline = time.monotonic() + _LINE_TIMEOUT_S
+        while b"\n" not in self._buf:
+            left = deadline - time.monotonic()
+            if left <= 0 or not select.select([fd], [], [], left)[0]:
+                self._died(grace_s=0.0)
+                return None, f"the valgrind zygote answered nothing for {_LINE_TIMEOUT_S:.0f} s"
+            chunk = os.read(fd, 65536)
+            if not chunk:
+                return None, self._died()
+            self._buf += chunk
+        line, _, self._buf = self._buf.partition(b"\n")
+        try:
+            msg = json.loads(line)
+        except ValueError:
+            self._died(grace_s=0.0)
+            return None, f"the valgrind zygote wrote {line[:80]!r}"
+        return msg, None
+
+    def _died(self, grace_s: float = 5.0) -> str:
+        """Why the zygote ended (its stdout closed, or it stopped answering): the last line
+        it wrote to stderr, else its exit status.  Killed with the children it leaves
+        behind (its process group) after ``grace_s``."""
+        proc = self._proc
+        assert proc is not None
+        end = time.monotonic() + grace_s
+        while time.monotonic() < end:  # exited (not reaped: its pid still names its group)?
+            try:
+                if os.waitid(os.P_PID, proc.pid, os.WEXITED | os.WNOHANG | os.WNOWAIT):
+                    break
+            except ChildProcessError:
+                break
+            time.sleep(0.05)
+        _kill(proc)
+        why = _last_line(self._dir / "zygote.stderr") or _exit_text(proc.returncode)
+        self.close()
+        return f"the valgrind zygote died ({why})"
+
+    def _collect(
+        self, name: str, pid: int, status: int, out: Path, log: Path
+    ) -> ChildCount | ChildFailed:
+        import signal
+
+        cg = self._dir / f"callgrind.out.{pid}"
+        try:
+            code = os.waitstatus_to_exitcode(status)
+            if code == -signal.SIGALRM:
+                return ChildFailed(f"{name}: the valgrind child ran over {CHILD_TIMEOUT_S:.0f} s")
+            if code != 0 or not out.is_file():
+                why = _last_line(log) or _exit_text(code)
+                return ChildFailed(f"{name}: the valgrind child failed ({why})")
+            text = cg.read_text(encoding="utf-8", errors="replace") if cg.is_file() else ""
+            totals = _TOTALS.findall(text)
+            if not totals:
+                return ChildFailed(f"{name}: callgrind wrote no instruction total ({cg.name})")
+            from ..store.records import RecordError, read_value
+
+            try:
+                data = json.loads(out.read_text(encoding="utf-8"))
+                key = read_value(CountKey, {**data["key"], **self.static}, "child", "key")
+                return ChildCount(key, int(totals[-1]), int(data["steps"]), int(data["iterations"]))
+            except (RecordError, KeyError, TypeError, ValueError) as exc:
+                return ChildFailed(f"{name}: the child's report is malformed ({exc})")
+        finally:
+            cg.unlink(missing_ok=True)
+            (self._dir / f"valgrind.log.{pid}").unlink(missing_ok=True)
 
 
-#: the probe's result per (shim, child environment, parent-side key fields): what the probe
+def _kill(proc: subprocess.Popen[bytes]) -> None:
+    """Kill the zygote's process group (the zygote and its children), then reap the zygote;
+    only before it is reaped, so that its pid still names its group."""
+    import signal
+
+    if proc.returncode is None:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except OSError:  # the group is gone already
+            pass
+    proc.wait()
+
+
+#: a live counter per (shim, zygote environment, parent-side key fields): what the probe
 #: measures depends on nothing else, so a second gate in one process (the tests, the Python
-#: API) does not pay for a second valgrind start-up of about 4 s
+#: API) does not pay for a second valgrind start-up of about 4 s; closed at exit
 _PROBED: dict[tuple[str, tuple[tuple[str, str], ...], tuple[tuple[str, str], ...]], Counter] = {}
 
 
+@atexit.register
+def _close_counters() -> None:
+    for counter in _PROBED.values():
+        counter.close()
+    _PROBED.clear()
+
+
 def start_counter() -> Counter:
-    """Build the shim and run the probe child (method, step 3), once per process and child
-    environment; BaselineError with one line when that fails (nothing can be counted here)."""
+    """Build the shim, start the zygote and run the probe child (method, step 3), once per
+    process and environment while its zygote lives; BaselineError with one line when that
+    fails (nothing can be counted here)."""
     shim = build_shim()
     static = {"compiler": compiler_version(), "valgrind": _first_line(["valgrind", "--version"])}
     memo = (str(shim), tuple(sorted(child_env().items())), tuple(sorted(static.items())))
-    if memo in _PROBED:
-        return _PROBED[memo]
+    old = _PROBED.pop(memo, None)
+    if old is not None:
+        if old.alive:
+            _PROBED[memo] = old
+            return old
+        old.close()
     try:
-        probe = _run_child(None, shim, None, 0, static)
+        counter = Counter(shim, static)
     except ChildFailed as exc:
         raise BaselineError(f"the instruction gate cannot count here: {exc}") from None
-    counter = Counter(shim, static, probe.key, probe.instructions / probe.steps)
     _PROBED[memo] = counter
     return counter
 
@@ -547,27 +874,18 @@ def count_entries(
     jobs: int = DEFAULT_JOBS,
     extra: dict[str, int] | None = None,
 ) -> tuple[dict[str, CountEntry], dict[str, str]]:
-    """Count every entry ``runs`` times, ``jobs`` valgrind children at a time: (the counts,
-    one line per entry whose child failed or ran under another key than the probe's)."""
+    """Count every entry ``runs`` times in one batch, ``jobs`` children at a time: (the
+    counts, one line per entry whose child failed or ran under another key than the probe's)."""
     extra = extra or {}
+    work = [n for _ in range(runs) for n in names]
+    results = counter.run([Job(n, states[n], extra.get(n, 0)) for n in work], jobs)
     counts: dict[str, list[ChildCount]] = {n: [] for n in names}
     failures: dict[str, str] = {}
-    work = [n for _ in range(runs) for n in names]
-    with concurrent.futures.ThreadPoolExecutor(max_workers=jobs) as ex:
-        futs = {
-            ex.submit(_run_child, n, counter.shim, states[n], extra.get(n, 0), counter.static): n
-            for n in work
-        }
-        try:
-            for fut in concurrent.futures.as_completed(futs):
-                n = futs[fut]
-                try:
-                    counts[n].append(fut.result())
-                except ChildFailed as exc:
-                    failures.setdefault(n, str(exc))
-        except BaseException:  # Ctrl-C (which the running children get too): start no more
-            ex.shutdown(wait=True, cancel_futures=True)
-            raise
+    for n, r in zip(work, results, strict=True):
+        if isinstance(r, ChildFailed):
+            failures.setdefault(n, str(r))
+        else:
+            counts[n].append(r)
     now: dict[str, CountEntry] = {}
     for n in names:
         if n in failures:
@@ -716,5 +1034,9 @@ def run_gate(
     return CountResult(key, now, judged, ratios, probs, elapsed, threshold)
 
 
-if __name__ == "__main__":  # the valgrind child (method, step 2)
-    sys.exit(child_main(sys.argv[1], sys.argv[2]))
+if __name__ == "__main__":  # the zygote under valgrind (method, step 2)
+    if sys.argv[1:2] != ["--zygote"] or len(sys.argv) != 3:
+        sys.exit(
+            "usage: python -m mpc_bench.jobs.regress_icount --zygote SHIM (the gate starts it)"
+        )
+    sys.exit(zygote_main(sys.argv[2]))
