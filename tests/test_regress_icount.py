@@ -3,8 +3,9 @@
 The fast tests check the parsing, the baseline's refusals and the CLI's one-line answers; the
 tests marked slow count real entries under valgrind (skipped where valgrind is missing): the
 key is measured inside valgrind, an unchanged entry reproduces its count within the threshold,
-an injected 5 % of added work is caught for that entry only, another key is not judged, and a
-failing child is one line.
+an injected 5 % of added work is caught for that entry only, another key is not judged, a
+failing child is one line while the other jobs of its batch are counted, a count does not
+depend on its place in the batch, and a dead zygote is one line per job.
 """
 
 from __future__ import annotations

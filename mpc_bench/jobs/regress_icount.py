@@ -17,7 +17,7 @@ but the JIT twins, :data:`LEFT_OUT`):
 2. **replay** in a child process (:func:`child_main`) forked by a **zygote**
    (:func:`zygote_main`): one process per counter (:class:`Counter`, :func:`start_counter`)
    under ``valgrind --tool=callgrind --instr-atstart=no --collect-atstart=no``, which imports
-   numpy, the shim, casadi and the controllers' modules once, uninstrumented (about 4.5 s
+   numpy, the shim, casadi and the controllers' modules once, uninstrumented (about 4.6 s
    under valgrind, which every child paid when each was its own valgrind process), and then
    forks one child per job of a batch (JSON lines on its stdin; at most ``--jobs`` alive at a
    time).  The child builds the controller, replays every state once uncounted (lazy imports,
@@ -83,8 +83,8 @@ from ..store import atomic
 
 SCHEMA = 1
 DEFAULT_BASELINE = "results/instructions.json"
-#: fail above baseline × this: unchanged gate runs read 0.9989-1.0009, one entry slowed by 5 %
-#: of added work 1.049-1.053 (README, "Regression gate", instruction gate)
+#: fail above baseline × this: unchanged gate runs read 0.99976-1.00031, one entry slowed by
+#: 5 % of added work 1.0505-1.0516 (docs/benchmark.md, "Instruction gate")
 DEFAULT_THRESHOLD = 1.02
 WORKLOAD_SCENARIO = "fig4_four_targets"
 STATE_STRIDE = 25  #: every 25th step of the 500-step closed loop
