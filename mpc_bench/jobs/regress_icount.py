@@ -31,9 +31,11 @@ but the JIT twins, :data:`LEFT_OUT`):
    (``CACHEGRIND_START_INSTRUMENTATION`` came with 3.22) and would need the subtraction of
    two runs; callgrind without cache simulation counts the same instructions (``Ir``).  The
    zygote runs in ``/`` with a fixed, minimal environment (:func:`child_env`:
-   ``PYTHONHASHSEED=0``, one BLAS/OpenMP thread); it does the same between any two forks
-   (each child reads its own spec), so a job's count does not depend on its place in the
-   batch nor on the batches before it; the garbage collector is off while counting.  A child
+   ``PYTHONHASHSEED=0``, one BLAS/OpenMP thread); between two forks it only waits for a
+   child and writes a line (the batch is parsed first, each child reads its own spec), so a
+   job's count does not depend on its place in the batch nor on the batches before it (the
+   same entry reads alike to a few parts per million); the garbage collector is off while
+   counting.  A child
    that fails (an exception, a signal, no report, no ``totals:``) or runs over
    :data:`CHILD_TIMEOUT_S` (its own alarm) is one line for its entry; a zygote that dies is
    one line for every entry it had not finished.
@@ -411,9 +413,9 @@ def zygote_main(shim_path: str) -> int:
     counted region).  Writes ``{"job": i, "pid", "status"}`` per finished child (``status``
     as :func:`os.waitpid` gives it) and ``{"done": true}`` per batch to stdout; EOF: exit 0.
 
-    The zygote's work between two forks is the same for every job (the batch is parsed
-    first, each child reads its own spec), so that a job's count does not depend on its place
-    in the batch.  No threads here: the children are forked."""
+    Between two forks the zygote only waits for a child and writes a line (the batch is
+    parsed first, each child reads its own spec), so that a job's count does not depend on
+    its place in the batch.  No threads here: the children are forked."""
     import ctypes
     import importlib
 
@@ -833,7 +835,7 @@ def _kill(proc: subprocess.Popen[bytes]) -> None:
 
 #: a live counter per (shim, zygote environment, parent-side key fields): what the probe
 #: measures depends on nothing else, so a second gate in one process (the tests, the Python
-#: API) does not pay for a second valgrind start-up of about 4 s; closed at exit
+#: API) does not pay for a second zygote start and probe (about 5 s); closed at exit
 _PROBED: dict[tuple[str, tuple[tuple[str, str], ...], tuple[tuple[str, str], ...]], Counter] = {}
 
 
