@@ -33,9 +33,9 @@ but the JIT twins, :data:`LEFT_OUT`):
    zygote runs in ``/`` with a fixed, minimal environment (:func:`child_env`:
    ``PYTHONHASHSEED=0``, one BLAS/OpenMP thread); between two forks it only waits for a
    child and writes a line (the batch is parsed first, each child reads its own spec), so a
-   job's count does not depend on its place in the batch nor on the batches before it (the
-   same entry reads alike to a few parts per million); the garbage collector is off while
-   counting.  A child
+   job's place in the batch moves its count little (the first job of a batch read
+   ``sqp-rti[c]`` 5e-4 above the later ones, ``pf`` within 3e-6; docs/benchmark.md); the
+   garbage collector is off while counting.  A child
    that fails (an exception, a signal, no report, no ``totals:``) or runs over
    :data:`CHILD_TIMEOUT_S` (its own alarm) is one line for its entry; a zygote that dies is
    one line for every entry it had not finished.
@@ -85,7 +85,7 @@ from ..store import atomic
 
 SCHEMA = 1
 DEFAULT_BASELINE = "results/instructions.json"
-#: fail above baseline × this: unchanged gate runs read 0.99976-1.00031, one entry slowed by
+#: fail above baseline × this: unchanged gate runs read 0.99977-1.00076, one entry slowed by
 #: 5 % of added work 1.0505-1.0516 (docs/benchmark.md, "Instruction gate")
 DEFAULT_THRESHOLD = 1.02
 WORKLOAD_SCENARIO = "fig4_four_targets"
@@ -414,8 +414,8 @@ def zygote_main(shim_path: str) -> int:
     as :func:`os.waitpid` gives it) and ``{"done": true}`` per batch to stdout; EOF: exit 0.
 
     Between two forks the zygote only waits for a child and writes a line (the batch is
-    parsed first, each child reads its own spec), so that a job's count does not depend on
-    its place in the batch.  No threads here: the children are forked."""
+    parsed first, each child reads its own spec), so that a job's place in the batch moves
+    its count little.  No threads here: the children are forked."""
     import ctypes
     import importlib
 
