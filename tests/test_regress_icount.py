@@ -246,3 +246,29 @@ def test_a_dead_zygote_is_one_line_per_job_and_start_counter_starts_another():
     assert not counter.alive
     again = ic.start_counter()
     assert again is not counter and again.alive and again.key == counter.key
+
+
+def test_fresh_bytecode_leaves_no_module_of_the_package_to_compile():
+    """Before the zygote starts, every module of the package has bytecode matching its source
+    (time and size in the .pyc header), so the zygote compiles nothing (what compiling in
+    the zygote allocates moved a count: :func:`~mpc_bench.jobs.regress_icount.fresh_bytecode`)."""
+    import importlib.util
+    import struct
+
+    import mpc_bench
+
+    ic.fresh_bytecode()
+    root = Path(mpc_bench.__file__).parent
+    stale = []
+    for src in root.rglob("*.py"):
+        pyc = Path(importlib.util.cache_from_source(str(src)))
+        st = src.stat()
+        try:
+            head = pyc.read_bytes()[:16]
+        except OSError:
+            stale.append(str(src))
+            continue
+        mtime, size = struct.unpack("<II", head[8:16])
+        if (mtime, size) != (int(st.st_mtime) & 0xFFFFFFFF, st.st_size & 0xFFFFFFFF):
+            stale.append(str(src))
+    assert stale == []

@@ -600,6 +600,22 @@ def record_states(name: str) -> ReplayStates:
 
 
 # ----------------------------------------------------------------------------- counting
+def fresh_bytecode() -> None:
+    """Write the missing or stale bytecode (``.pyc``) of this package before the zygote starts.
+
+    Otherwise the zygote (whose environment lets it write bytecode) compiles every module
+    edited since the last gate, and what compiling allocates moves where the counted code's
+    data lands: the first gate after an edit read ``pf`` 1.0201 of its baseline, the next ones
+    0.9996.  ``compileall`` checks each module's source time and size, so this is quick when
+    nothing changed; the installed packages' bytecode is written at installation (``make
+    install``)."""
+    import compileall
+
+    import mpc_bench
+
+    compileall.compile_dir(str(Path(mpc_bench.__file__).parent), quiet=2, workers=1)
+
+
 #: how long the parent waits for the zygote's next line before it kills it (a child's own
 #: alarm ends it after CHILD_TIMEOUT_S; this covers a zygote that hangs)
 _LINE_TIMEOUT_S = CHILD_TIMEOUT_S + 120.0
@@ -616,6 +632,7 @@ class Counter:
         self._batches = 0
         self._buf = b""
         self._proc: subprocess.Popen[bytes] | None = None
+        fresh_bytecode()
         argv = [
             "valgrind",
             "--tool=callgrind",
