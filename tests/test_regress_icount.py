@@ -272,3 +272,25 @@ def test_fresh_bytecode_leaves_no_module_of_the_package_to_compile():
         if (mtime, size) != (int(st.st_mtime) & 0xFFFFFFFF, st.st_size & 0xFFFFFFFF):
             stale.append(str(src))
     assert stale == []
+
+
+def test_fresh_bytecode_on_a_read_only_package_is_no_error(monkeypatch, tmp_path):
+    """Where the package's folder cannot be written, the gate goes on (the zygote then compiles
+    the same modules in every gate, so its counts still agree with each other); where it can,
+    the bytecode is written."""
+    import importlib.util
+    import py_compile
+
+    src = tmp_path / "module.py"
+    src.write_text("X = 1\n", encoding="utf-8")
+    pyc = Path(importlib.util.cache_from_source(str(src)))
+
+    def read_only(*args, **kwargs):
+        raise PermissionError(13, "Permission denied")
+
+    with monkeypatch.context() as mp:
+        mp.setattr(py_compile, "compile", read_only)
+        ic.fresh_bytecode(tmp_path)
+    assert not pyc.exists()
+    ic.fresh_bytecode(tmp_path)
+    assert pyc.is_file()

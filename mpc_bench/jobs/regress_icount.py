@@ -600,7 +600,7 @@ def record_states(name: str) -> ReplayStates:
 
 
 # ----------------------------------------------------------------------------- counting
-def fresh_bytecode() -> None:
+def fresh_bytecode(folder: Path | None = None) -> None:
     """Write the missing or stale bytecode (``.pyc``) of this package before the zygote starts.
 
     Otherwise the zygote (whose environment lets it write bytecode) compiles every module
@@ -613,7 +613,11 @@ def fresh_bytecode() -> None:
 
     import mpc_bench
 
-    compileall.compile_dir(str(Path(mpc_bench.__file__).parent), quiet=2, workers=1)
+    root = Path(mpc_bench.__file__).parent if folder is None else folder
+    try:
+        compileall.compile_dir(str(root), quiet=2, workers=1)
+    except OSError:  # a read-only installation: the zygote compiles alike in every gate
+        pass
 
 
 #: how long the parent waits for the zygote's next line before it kills it (a child's own
