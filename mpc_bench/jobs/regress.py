@@ -393,6 +393,30 @@ def measure_entries(
     return out
 
 
+def in_fresh_processes(fn: Any, args: tuple, runs: int, side_by_side: int) -> list[Any]:
+    """``fn(*args)`` ``runs`` times, each in a new (spawned) process, ``side_by_side`` at a time
+    (1: one after the other); Ctrl-C or a raise ends the workers too."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from .executor import LocalExecutor, _worker_init
+
+    ex = ProcessPoolExecutor(
+        max_workers=side_by_side,
+        mp_context=mp.get_context("spawn"),
+        initializer=_worker_init,
+        max_tasks_per_child=1,  # every run starts in a new process
+    )
+    try:
+        futs = [ex.submit(fn, *args) for _ in range(runs)]
+        out = [f.result() for f in futs]
+    except BaseException:
+        LocalExecutor._end_pool(ex)
+        raise
+    ex.shutdown(wait=True)
+    return out
+
+
 def measure_processes(
     names: list[str], slowdowns: dict[str, Slowdown] | None = None, processes: int = PROCESSES
 ) -> tuple[dict[str, BaselineEntry], list[str]]:
@@ -404,23 +428,8 @@ def measure_processes(
         raise ConfigError(f"--processes {processes} must be an integer >= 1")
     if processes == 1:
         return combine_runs([measure_entries(names, slowdowns)])
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-
-    from .executor import LocalExecutor, _worker_init
-
-    runs = []
-    for _ in range(int(processes)):
-        # a pool of one worker per run: every measurement starts in a new process
-        ex = ProcessPoolExecutor(
-            max_workers=1, mp_context=mp.get_context("spawn"), initializer=_worker_init
-        )
-        try:
-            runs.append(ex.submit(measure_entries, names, slowdowns).result())
-        except BaseException:
-            LocalExecutor._end_pool(ex)  # Ctrl-C or a raise: the worker goes too
-            raise
-        ex.shutdown(wait=True)
+    # one after the other: a measurement times alone
+    runs = in_fresh_processes(measure_entries, (names, slowdowns), int(processes), 1)
     return combine_runs(runs)
 
 
@@ -464,6 +473,9 @@ def differing(runs: list[dict[str, BaselineEntry]]) -> list[str]:
     ]
 
 
+#: the problem of an entry whose figures differed between the measuring processes
+DIFFER = "deterministic figures differ between the measuring processes"
+
 #: processes that run the closed loops side by side when the times are not measured
 #: (:func:`figure_processes`): two, so the figures are still checked to reproduce
 FIGURE_PROCESSES = 2
@@ -500,20 +512,7 @@ def figure_processes(
     k = min(int(processes), FIGURE_PROCESSES)
     if k == 1:
         return measure_figures(names), []
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-
-    from .executor import LocalExecutor, _worker_init
-
-    ex = ProcessPoolExecutor(max_workers=k, mp_context=mp.get_context("spawn"),
-                             initializer=_worker_init)  # fmt: skip
-    try:
-        futs = [ex.submit(measure_figures, names) for _ in range(k)]
-        runs = [f.result() for f in futs]
-    except BaseException:
-        LocalExecutor._end_pool(ex)
-        raise
-    ex.shutdown(wait=True)
+    runs = in_fresh_processes(measure_figures, (names,), k, k)
     return runs[0], differing(runs)
 
 
@@ -1125,7 +1124,7 @@ def _judge_figures(
     for n, e in now.items():
         problems[n] = figure_problems(e, base.controllers[n])
         if n in differ:
-            problems[n].append("deterministic figures differ between the measuring processes")
+            problems[n].append(DIFFER)
     env = base.environment
     cpu = f"{env.get('cpu') or 'an unnamed CPU'}, {env.get('cores') or '?'} cores"
     return GateResult(now, base.controllers, problems, elapsed, {}, None, False, False, cpu)
@@ -1224,5 +1223,5 @@ def run_gate(
             )
         )
         if n in differ:
-            problems[n].append("deterministic figures differ between the measuring processes")
+            problems[n].append(DIFFER)
     return GateResult(now, entries, problems, elapsed, rel, state, calibrated)
