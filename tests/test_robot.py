@@ -18,6 +18,7 @@ from mpc_bench.model.robot import (
     spherical_to_twist,
     twist_to_spherical,
     wrap_angle,
+    wrap_scalar,
 )
 
 ROBOT = cob3()
@@ -60,6 +61,63 @@ def test_wrap_angle_range_and_congruence(a):
 @given(st.floats(-math.pi, math.pi, allow_nan=False).filter(lambda a: a > -math.pi))
 def test_wrap_angle_identity_in_range(a):
     assert wrap_angle(a) == a
+
+
+def _array_wrap(a: np.ndarray) -> np.ndarray:
+    """wrap_angle's array path (a 1-d array never takes the scalar one)."""
+    return wrap_angle(np.asarray(a, dtype=float))
+
+
+@given(st.floats(allow_nan=True, allow_infinity=True))
+def test_wrap_scalar_is_the_array_path_bit_for_bit(a):
+    with np.errstate(invalid="ignore"):
+        ref = _array_wrap(np.array([a]))[0]
+    got = wrap_scalar(a)
+    assert type(got) is float
+    if math.isnan(ref):
+        assert math.isnan(got)
+    else:
+        assert got == ref and math.copysign(1.0, got) == math.copysign(1.0, ref)
+
+
+def test_wrap_scalar_at_the_interval_ends_and_far_out():
+    """The values where the floor division rounds one period off, and huge ones."""
+    pi, two_pi = math.pi, 2.0 * math.pi
+    ends = [
+        pi,
+        -pi,
+        np.nextafter(pi, 0.0),
+        np.nextafter(-pi, 0.0),
+        np.nextafter(pi, 4.0),
+        np.nextafter(-pi, -4.0),
+        3 * pi,
+        -3 * pi,
+        1e3 * two_pi + pi,
+        -1e3 * two_pi - pi,
+        1e15,
+        -1e15,
+        2.0**53,
+        1e300,
+        -1e300,
+        5e-324,
+        -0.0,
+        0.0,
+    ]
+    a = np.array(ends, dtype=float)
+    a = np.concatenate([a, np.nextafter(a, np.inf), np.nextafter(a, -np.inf)])
+    ref = _array_wrap(a)
+    got = np.array([wrap_scalar(float(v)) for v in a])
+    assert np.array_equal(np.signbit(got), np.signbit(ref))
+    assert np.array_equal(got, ref)
+
+
+def test_wrap_angle_of_a_scalar_is_a_numpy_float_as_before():
+    for a in (7.0, np.float64(-7.0), 3, np.int64(-4), np.float32(2.5)):
+        w = wrap_angle(a)
+        assert isinstance(w, np.float64)
+        assert w == _array_wrap(np.array([float(a)]))[0]
+    assert isinstance(wrap_angle(np.array(7.0)), np.float64)  # a 0-d array: the array path
+    assert np.isnan(wrap_angle(math.inf)) and np.isnan(wrap_angle(math.nan))
 
 
 def test_wrap_angle_ends_and_broadcast():

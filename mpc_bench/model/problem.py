@@ -37,7 +37,7 @@ from dataclasses import asdict, dataclass, fields
 import numpy as np
 
 from ..errors import ConfigError
-from .robot import wrap_angle
+from .robot import wrap_angle, wrap_scalar
 
 POTENTIALS = ("smoothed", "original")
 
@@ -241,7 +241,7 @@ def desired_velocity(x0, target, cfg: ProblemConfig) -> np.ndarray:
     if abs(theta_d) > 0.5 * math.pi - POLE_BAND:
         e_phi = 0.0
     else:
-        e_phi = _wrap_scalar(phi_d - float(x0[0]))
+        e_phi = wrap_scalar(phi_d - float(x0[0]))
     v_phi, v_theta = cfg.kp * e_phi, cfg.kp * e_theta
     n = math.hypot(v_phi, v_theta)
     if n > cfg.x_max:
@@ -250,23 +250,9 @@ def desired_velocity(x0, target, cfg: ProblemConfig) -> np.ndarray:
     return np.array((v_phi, v_theta))
 
 
-_TWO_PI = 2.0 * math.pi
 #: np.cumsum without its Python wrapper (half its cost on the (N, 2) arrays of the hot path);
 #: a sequential sum in index order, no BLAS
 _prefix_sum = np.add.accumulate
-
-
-def _wrap_scalar(a: float) -> float:
-    """:func:`mpc_bench.model.robot.wrap_angle` of one float, the same operations (non-finite:
-    there)."""
-    if not math.isfinite(a):
-        return float(wrap_angle(a))
-    w = a + _TWO_PI * math.floor((math.pi - a) / _TWO_PI)
-    if w > math.pi:
-        w -= _TWO_PI
-    if w <= -math.pi:
-        w += _TWO_PI
-    return w
 
 
 def potential_of_s(s, cfg: ProblemConfig, kind: str = "smoothed", order: int = 0, xp=np):
@@ -402,6 +388,30 @@ class Problem:
         X[0] = x0
         X[1:, :2] = Z[:N]
         X[1:, 2:] = Z[N:]
+        return X
+
+    def predict_many(self, x0s, Us) -> np.ndarray:
+        """:meth:`predict` of R plans at once: x0s (R, 4), Us (R, N, 2) -> (R, N+1, 4).
+
+        The same operations as :meth:`free_response` and :meth:`forward`, along the stage axis
+        of a batch (np.add.accumulate adds each lane in index order), so row r is
+        ``predict(x0s[r], Us[r])`` bit for bit.  The closed loop measures its plans' violations
+        a chunk at a time with it, instead of one Python call per step."""
+        x0s, Us = np.asarray(x0s, dtype=float), np.asarray(Us, dtype=float)
+        N, R = self.cfg.N, x0s.shape[0]
+        p0, v0 = x0s[:, None, :2], x0s[:, None, 2:]
+        Z0 = self._pos_mask * p0 + self._kdt * v0 + (1.0 - self._pos_mask) * v0
+        Z = np.empty((R, 2 * N, 2))
+        S = _prefix_sum(Us, 1, None, Z[:, N:])
+        P = _prefix_sum(S, 1, None, Z[:, :N])
+        P -= 0.5 * S
+        P *= self._dt2
+        S *= self.cfg.dt
+        Z += Z0
+        X = np.empty((R, N + 1, 4))
+        X[:, 0] = x0s
+        X[:, 1:, :2] = Z[:, :N]
+        X[:, 1:, 2:] = Z[:, N:]
         return X
 
     # ------------------------------------------------------------------ potentials

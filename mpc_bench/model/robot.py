@@ -81,12 +81,33 @@ def _scalar_or_array(a: np.ndarray):
     return a[()] if a.ndim == 0 else a
 
 
+def wrap_scalar(a: float) -> float:
+    """:func:`wrap_angle` of one float, by the same IEEE operations on Python floats, so bit
+    for bit the same number (NaN for a non-finite ``a``, as there).  A tenth of the array path's
+    cost: the closed loop and every controller's ẋ_d wrap a few scalars each step, and numpy's
+    0-d arrays made that tens of µs a step."""
+    if not math.isfinite(a):
+        return math.nan
+    # the floor of a finite float is an integer a float holds exactly, so the product rounds
+    # as numpy's float64 product does
+    w = a + _TWO_PI * math.floor((math.pi - a) / _TWO_PI)
+    if w > math.pi:
+        w -= _TWO_PI
+    if w <= -math.pi:
+        w += _TWO_PI
+    return w
+
+
 def wrap_angle(a):
     """Wrap angles to (-pi, pi] (floor-based, broadcasting).
 
     Values already in (-pi, pi] are returned unchanged bit for bit; ``wrap_angle(-pi) == pi``.
     Unlike ``atan2(sin a, cos a)`` this involves no trigonometry and no rounding in range.
+    A scalar goes through :func:`wrap_scalar` (the same number) and comes back as a numpy
+    float, as a 0-d array's result does.
     """
+    if isinstance(a, float | int | np.floating | np.integer) and not isinstance(a, bool):
+        return np.float64(wrap_scalar(float(a)))
     a = np.asarray(a, dtype=float)
     w = a + _TWO_PI * np.floor((math.pi - a) / _TWO_PI)
     # Rounding in the floor division can land one period off at the interval ends.

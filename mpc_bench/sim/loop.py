@@ -641,15 +641,16 @@ def _record_step(
 class PlanViolations:
     """The violation of each step's plan (docs/constraints.md, :class:`Violation`) and the
     numbers of :data:`INFO_COLUMNS` it reports, into the chunked arrays.  Outside the timed
-    region, like the plan's cost.  The plans' predicted states are kept for the rows of a
-    chunk and their rates evaluated in one vectorised call when it ends (:meth:`flush`):
-    row by row, the same numbers as :meth:`~mpc_bench.model.constraints.Limits.violation`.  Every
-    row is written (nan where there is nothing), as the ring is reused chunk by chunk."""
+    region, like the plan's cost.  The plans and their x_0 are kept for the rows of a chunk,
+    and their states predicted and rates evaluated in vectorised calls when it ends
+    (:meth:`flush`): row by row, the same numbers as
+    :meth:`~mpc_bench.model.constraints.Limits.violation`.  Every row is written (nan where
+    there is nothing), as the ring is reused chunk by chunk."""
 
     def __init__(self, tr: Trace, measure: Limits) -> None:
         self.tr, self.measure = tr, measure
         C, N = tr.chunk, measure.N
-        self.X = np.zeros((C, N, 4))  #: predicted x_1..x_N of each row's plan
+        self.x0 = np.zeros((C, 4))  #: x_0 of each row's plan
         self.U = np.zeros((C, N, 2))
         self.has = np.zeros(C, dtype=bool)  #: the row's plan is finite and of length N
 
@@ -673,8 +674,7 @@ class PlanViolations:
                 v = self.measure.violation(x0, U)
             self._put(r, v.rate_max, v.rate_rms, v.box_max, v.slack_sum)
             return
-        with np.errstate(over="ignore", invalid="ignore"):  # a diverging plan says so (inf)
-            self.X[r] = self.measure.problem.predict(x0, U)[1:]
+        self.x0[r] = x0
         self.U[r] = U
         self.has[r] = True
 
@@ -683,9 +683,10 @@ class PlanViolations:
         idx = np.flatnonzero(self.has[:rows])
         if idx.size == 0:
             return
-        ms, n, m = self.measure, self.X.shape[1], self.measure.M
-        with np.errstate(over="ignore", invalid="ignore"):
-            e = ms.excess(ms.rates(self.X[idx].reshape(-1, 4))).reshape(idx.size, n * m)
+        ms, n, m = self.measure, self.U.shape[1], self.measure.M
+        with np.errstate(over="ignore", invalid="ignore"):  # a diverging plan says so (inf)
+            X = ms.problem.predict_many(self.x0[idx], self.U[idx])[:, 1:]
+            e = ms.excess(ms.rates(X.reshape(-1, 4))).reshape(idx.size, n * m)
             box = np.maximum(np.abs(self.U[idx]) - ms.cfg.u_max, 0.0).reshape(idx.size, -1)
             rms = np.sqrt(np.mean(e * e, axis=1))
         self._put(idx, e.max(axis=1), rms, box.max(axis=1), e.sum(axis=1))
