@@ -60,7 +60,7 @@ def test_condensed_prediction_equals_recursion(problems, i):
 
 
 @pytest.mark.parametrize("N", [1, 2, 16, 40])
-def test_predict_many_is_predict_row_by_row_bit_for_bit(N):
+def test_predict_of_a_batch_is_predict_row_by_row_bit_for_bit(N):
     """The batched prediction the closed loop measures its plans with: the same numbers as one
     plan at a time, to the last bit, also for plans of wildly different scales."""
     pr = Problem(ProblemConfig(N=N, dt=0.03), [[0.3, 0.2], [1.0, -0.4]])
@@ -68,11 +68,11 @@ def test_predict_many_is_predict_row_by_row_bit_for_bit(N):
     R = 9
     x0s = rng.normal(size=(R, 4)) * np.array([3.0, 1.0, 5.0, 5.0])
     Us = rng.normal(size=(R, N, 2)) * (10.0 ** rng.uniform(-6, 6, size=(R, 1, 1)))
-    X = pr.predict_many(x0s, Us)
+    X = pr.predict(x0s, Us)
     assert X.shape == (R, N + 1, 4)
     for r in range(R):
         assert np.array_equal(X[r], pr.predict(x0s[r], Us[r]))
-    assert np.array_equal(pr.predict_many(x0s[:1], Us[:1])[0], pr.predict(x0s[0], Us[0]))
+    assert np.array_equal(pr.predict(x0s[:1], Us[:1])[0], pr.predict(x0s[0], Us[0]))
 
 
 def _dense_G_by_columns(N, dt):

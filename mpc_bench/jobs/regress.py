@@ -1127,7 +1127,17 @@ def _judge_figures(
             problems[n].append(DIFFER)
     env = base.environment
     cpu = f"{env.get('cpu') or 'an unnamed CPU'}, {env.get('cores') or '?'} cores"
-    return GateResult(now, base.controllers, problems, elapsed, {}, None, False, False, cpu)
+    return GateResult(
+        now,
+        base.controllers,
+        problems,
+        elapsed,
+        relative={},
+        state=None,
+        calibrated=False,
+        timed=False,
+        baseline_cpu=cpu,
+    )
 
 
 def run_gate(
@@ -1180,7 +1190,6 @@ def run_gate(
             now, differ = measure_processes(names, slowdown or {}, processes)
         else:  # no time could be judged: the figures alone, side by side
             now, differ = figure_processes(names, processes)
-            assert base is not None
             return _judge_figures(now, differ, base, time.perf_counter() - t0)
     elapsed = time.perf_counter() - t0
     if update and differ:

@@ -608,16 +608,15 @@ def fresh_bytecode(folder: Path | None = None) -> None:
     data lands: the first gate after an edit read ``pf`` 1.0201 of its baseline, the next ones
     0.9996.  ``compileall`` checks each module's source time and size, so this is quick when
     nothing changed; the installed packages' bytecode is written at installation (``make
-    install``)."""
+    install``).  A module whose bytecode cannot be written (a read-only installation) is
+    skipped: compileall reports it in its result, never raises, and the zygote then compiles
+    alike in every gate."""
     import compileall
 
     import mpc_bench
 
     root = Path(mpc_bench.__file__).parent if folder is None else folder
-    try:
-        compileall.compile_dir(str(root), quiet=2, workers=1)
-    except OSError:  # a read-only installation: the zygote compiles alike in every gate
-        pass
+    compileall.compile_dir(str(root), quiet=2, workers=1)
 
 
 #: how long the parent waits for the zygote's next line before it kills it (a child's own
@@ -680,7 +679,9 @@ class Counter:
         """End the zygote (EOF on its stdin: it exits between batches; killed with its
         children if it does not within 30 s) and remove its files."""
         proc, self._proc = self._proc, None
-        if proc is not None:
+        try:
+            if proc is None:
+                return
             try:
                 if proc.stdin is not None:
                     proc.stdin.close()
@@ -696,8 +697,7 @@ class Counter:
             finally:
                 if proc.stdout is not None:
                     proc.stdout.close()
-                shutil.rmtree(self._dir, ignore_errors=True)
-        else:
+        finally:
             shutil.rmtree(self._dir, ignore_errors=True)
 
     def run(self, jobs: list[Job], parallel: int = 1) -> list[ChildCount | ChildFailed]:

@@ -334,9 +334,11 @@ class Problem:
 
     # ------------------------------------------------------------------ trajectory
     def free_response(self, x0) -> np.ndarray:
-        """Positions and velocities of x_1..x_N for U = 0, shape (2N, 2)."""
-        x0 = np.asarray(x0, dtype=float)
-        return self._pos_mask * x0[:2] + self._kdt * x0[2:] + (1.0 - self._pos_mask) * x0[2:]
+        """Positions and velocities of x_1..x_N for U = 0, shape (2N, 2); (..., 2N, 2) for a
+        batch x0 (..., 4)."""
+        x0 = np.asarray(x0, dtype=float)[..., None, :]
+        p0, v0 = x0[..., :2], x0[..., 2:]
+        return self._pos_mask * p0 + self._kdt * v0 + (1.0 - self._pos_mask) * v0
 
     def forward(self, Z0, U) -> np.ndarray:
         """Z = Z0 + G U: positions and velocities of x_1..x_N, shape (2N, 2), in O(N).
@@ -346,10 +348,12 @@ class Problem:
         S_k = u_0 + … + u_{k−1}, V_k = v_0 + dt S_k and P_k = p_0 + k dt v_0 + dt²(S_1 + … + S_k
         − S_k/2), the products G_v U and G_p U of the module docstring without the (2N × N) G.
         np.cumsum adds in order without BLAS, so the numbers do not depend on the CPU's BLAS
-        kernels.  Z0 is :meth:`free_response` (x_0).
+        kernels.  Z0 is :meth:`free_response` (x_0).  The stage axis comes first: U of shape
+        (N, ..., 2) is a batch of plans along its middle axes (Z0 (2N, ..., 2)), each summed
+        alone; the hot path's single plan (N, 2) pays nothing for that.
         """
         N = self.cfg.N
-        Z = np.empty((2 * N, 2))
+        Z = np.empty((2 * N,) + U.shape[1:])
         S = _prefix_sum(U, 0, None, Z[N:])  # S_k, k = 1..N
         P = _prefix_sum(S, 0, None, Z[:N])  # S_1 + … + S_k
         P -= 0.5 * S
@@ -381,37 +385,21 @@ class Problem:
         return lam_v[::-1]
 
     def predict(self, x0, U) -> np.ndarray:
-        """States x_0..x_N, shape (N+1, 4), by the O(N) forward recursion (:meth:`forward`)."""
-        Z = self.forward(self.free_response(x0), np.asarray(U, dtype=float))
+        """States x_0..x_N, shape (N+1, 4), by the O(N) forward recursion (:meth:`forward`).
+
+        Leading axes are a batch: x0 (..., 4) and U (..., N, 2) give (..., N+1, 4), each plan
+        by the same operations as alone, so bit for bit its own prediction (the closed loop
+        predicts a chunk's plans in one call to measure their violations)."""
+        x0 = np.asarray(x0, dtype=float)
+        Z0, U = self.free_response(x0), np.asarray(U, dtype=float)
+        # forward sums along its first axis: a batch's stage axis goes there and back (views;
+        # for a single plan swapaxes(0, 0) is the array itself)
+        Z = self.forward(Z0.swapaxes(0, -2), U.swapaxes(0, -2)).swapaxes(0, -2)
         N = self.cfg.N
-        X = np.empty((N + 1, 4))
-        X[0] = x0
-        X[1:, :2] = Z[:N]
-        X[1:, 2:] = Z[N:]
-        return X
-
-    def predict_many(self, x0s, Us) -> np.ndarray:
-        """:meth:`predict` of R plans at once: x0s (R, 4), Us (R, N, 2) -> (R, N+1, 4).
-
-        The same operations as :meth:`free_response` and :meth:`forward`, along the stage axis
-        of a batch (np.add.accumulate adds each lane in index order), so row r is
-        ``predict(x0s[r], Us[r])`` bit for bit.  The closed loop measures its plans' violations
-        a chunk at a time with it, instead of one Python call per step."""
-        x0s, Us = np.asarray(x0s, dtype=float), np.asarray(Us, dtype=float)
-        N, R = self.cfg.N, x0s.shape[0]
-        p0, v0 = x0s[:, None, :2], x0s[:, None, 2:]
-        Z0 = self._pos_mask * p0 + self._kdt * v0 + (1.0 - self._pos_mask) * v0
-        Z = np.empty((R, 2 * N, 2))
-        S = _prefix_sum(Us, 1, None, Z[:, N:])
-        P = _prefix_sum(S, 1, None, Z[:, :N])
-        P -= 0.5 * S
-        P *= self._dt2
-        S *= self.cfg.dt
-        Z += Z0
-        X = np.empty((R, N + 1, 4))
-        X[:, 0] = x0s
-        X[:, 1:, :2] = Z[:, :N]
-        X[:, 1:, 2:] = Z[:, N:]
+        X = np.empty(Z.shape[:-2] + (N + 1, 4))
+        X[..., 0, :] = x0
+        X[..., 1:, :2] = Z[..., :N, :]
+        X[..., 1:, 2:] = Z[..., N:, :]
         return X
 
     # ------------------------------------------------------------------ potentials

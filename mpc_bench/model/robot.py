@@ -106,7 +106,7 @@ def wrap_angle(a):
     A scalar goes through :func:`wrap_scalar` (the same number) and comes back as a numpy
     float, as a 0-d array's result does.
     """
-    if isinstance(a, float | int | np.floating | np.integer) and not isinstance(a, bool):
+    if isinstance(a, float | int | np.floating | np.integer):
         return np.float64(wrap_scalar(float(a)))
     a = np.asarray(a, dtype=float)
     w = a + _TWO_PI * np.floor((math.pi - a) / _TWO_PI)

@@ -38,7 +38,7 @@ import numpy as np
 from ..controllers.base import RAISED_AFTER
 from ..model.constraints import Limits, LimitsConfig
 from ..model.problem import POLE_BAND, RHO_HOLD
-from ..model.robot import wrap_angle
+from ..model.robot import wrap_scalar
 from ..store.metrics import PlantStats, StepStats
 from .perturb import Perturbation, PerturbSpec
 from .plant import Command, DelayLine, Period, PlantConfig, wheel_modules
@@ -383,7 +383,7 @@ def _mpc_state(own: np.ndarray, meas: tuple[float, float, float], target) -> np.
     if m_rho >= RHO_HOLD:
         x0[1] = m_theta
         x0[0] = m_phi if abs(m_theta) <= 0.5 * math.pi - POLE_BAND else target[0]
-    x0[0] = wrap_angle(x0[0])
+    x0[0] = wrap_scalar(float(x0[0]))
     x0[1] = min(max(x0[1], -0.5 * math.pi), 0.5 * math.pi)
     return x0
 
@@ -685,7 +685,7 @@ class PlanViolations:
             return
         ms, n, m = self.measure, self.U.shape[1], self.measure.M
         with np.errstate(over="ignore", invalid="ignore"):  # a diverging plan says so (inf)
-            X = ms.problem.predict_many(self.x0[idx], self.U[idx])[:, 1:]
+            X = ms.problem.predict(self.x0[idx], self.U[idx])[:, 1:]
             e = ms.excess(ms.rates(X.reshape(-1, 4))).reshape(idx.size, n * m)
             box = np.maximum(np.abs(self.U[idx]) - ms.cfg.u_max, 0.0).reshape(idx.size, -1)
             rms = np.sqrt(np.mean(e * e, axis=1))
