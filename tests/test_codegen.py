@@ -332,8 +332,11 @@ def _nlp_library(builder, *args, **kwargs):
     return library
 
 
-def _project_libraries(N: int = 3) -> dict[str, Callable[[], Library]]:
-    """name -> a call building one library the project builds, for a short horizon: the
+def _project_libraries(N: int = 2) -> dict[str, Callable[[], Library]]:
+    """name -> a call building one library the project builds, for the shortest horizon with
+    a stage-to-stage link (multiple shooting's continuity constraint between two stages): every
+    kind of code a generator emits, which a longer N only repeats (the NLP libraries' build
+    time grows with N: 13 s for all of them here, 19 s at N = 3): the
     hand-written kernels (their one N-free source each: pmp_rules holds every rule and both
     potentials, run-time inputs), the CasADi-generated kernels (both
     potentials) and the -jit controllers' NLP libraries (every builder, shooting and

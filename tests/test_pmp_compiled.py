@@ -34,8 +34,8 @@ from mpc_bench.controllers import build_controller
 from mpc_bench.controllers.base import shift_plan
 from mpc_bench.errors import ConfigError, SolverNotFound
 from mpc_bench.jobs.cell import run_cell
-from mpc_bench.model.casadi_nlp import cost_expr
-from mpc_bench.model.problem import POLE_BAND, Problem, desired_velocity
+from mpc_bench.model.casadi_nlp import cost_expr, potential_expr
+from mpc_bench.model.problem import POLE_BAND, Problem, condensing_matrix, desired_velocity
 from mpc_bench.sim.scenario import list_scenarios
 from mpc_bench.sim.settings import resolve
 
@@ -73,8 +73,45 @@ def _pair(robot, **overrides):
 
 
 @functools.lru_cache(maxsize=4)
+def _potential_hessian_function(cfg, C_bytes: bytes):
+    """∇² Σ_i J_i(φ, θ) (2 × 2) on the controller's potential, by CasADi AD, mapped over the
+    N stages: (N, 2) points in, the N Hessians side by side (2, 2N) out."""
+    C = np.frombuffer(C_bytes).reshape(-1, 2)
+    p = ca.SX.sym("p", 2)
+    H = ca.hessian(potential_expr(cfg, C, p[0], p[1], cfg.potential), p)[0]
+    return ca.Function("Hpot", [p], [H]).map(cfg.N)
+
+
+def hessian(ctrl, x0, xd, U) -> np.ndarray:
+    """∇²J w.r.t. vec(U) (column-major, 2N × 2N) on the controller's potential.
+
+    J is quadratic in the inputs and velocities and U enters the positions linearly
+    (P = p_0 + k dt v_0 + G_p U, V = v_0 + G_v U), so the Hessian is
+    R + q G_vᵀG_v per coordinate plus G_pᵀ diag(H_pot,k) G_p, where the 2 × 2 Hessians of the
+    potentials at the predicted points come from CasADi's AD (one mapped call).  Equal to the
+    AD Hessian of the whole J to rounding (test_hessian_is_the_ad_hessian_of_j) at a fraction
+    of its cost: that SX function took 0.9 ms a call, on every iterate of every replayed step.
+    """
+    cfg, pr = ctrl.cfg, ctrl.problem
+    N = cfg.N
+    G = condensing_matrix(N, cfg.dt)
+    Gp, Gv = G[:N], G[N:]
+    P = pr.forward(pr.free_response(x0), np.asarray(U, dtype=float))[:N]
+    Hpot = np.array(_potential_hessian_function(cfg, pr.C.tobytes())(P.T)).reshape(2, N, 2)
+    H = np.empty((2 * N, 2 * N))
+    for a in range(2):
+        for b in range(2):
+            block = Gp.T @ (Hpot[a, :, b][:, None] * Gp)
+            if a == b:
+                block += pr._qv[a] * (Gv.T @ Gv) + pr._rdiag[a] * np.eye(N)
+            H[a * N : (a + 1) * N, b * N : (b + 1) * N] = block
+    return H
+
+
+@functools.lru_cache(maxsize=4)
 def _hessian_function(cfg, C_bytes: bytes):
-    """∇²J w.r.t. vec(U) (column-major) on the controller's potential, by CasADi."""
+    """∇²J w.r.t. vec(U) (column-major) on the controller's potential, by CasADi: the reference
+    of :func:`hessian`."""
     C = np.frombuffer(C_bytes).reshape(-1, 2)
     x0, xd, u = ca.SX.sym("x0", 4), ca.SX.sym("xd", 2), ca.SX.sym("u", 2 * cfg.N)
     J = cost_expr(cfg, C, x0, xd, ca.reshape(u, cfg.N, 2), cfg.potential)
@@ -84,7 +121,6 @@ def _hessian_function(cfg, C_bytes: bytes):
 def _amplification(ctrl, x0, xd, warm):
     """(numpy plan, A = Π_i max(1, ‖I − K∇²J(U_i)‖₂)) along the numpy iterates from ``warm``."""
     pr, K = ctrl.problem, ctrl.K
-    hess = _hessian_function(ctrl.cfg, pr.C.tobytes())
     Z0 = pr.free_response(x0)
     U = warm - K * pr.cost_grad_z(Z0, xd, warm)[1]
     iterates = [warm, U.copy()]
@@ -93,7 +129,7 @@ def _amplification(ctrl, x0, xd, warm):
         iterates.append(U.copy())
     A = 1.0
     for Ui in iterates[:-1]:
-        lam = np.linalg.eigvalsh(np.array(hess(x0, xd, Ui.ravel(order="F"))))
+        lam = np.linalg.eigvalsh(hessian(ctrl, x0, xd, Ui))
         A *= max(1.0, float(np.abs(1.0 - K * lam).max()))
     return U, A
 
@@ -112,6 +148,21 @@ def check_plan(ctrl, x0, xd, warm, U_c, U_n) -> tuple[float, float]:
 
 
 # ---------------------------------------------------------------------------- settings, build
+@pytest.mark.parametrize("potential", ["smoothed", "original"])
+def test_hessian_is_the_ad_hessian_of_j(robot, potential):
+    """The structured Hessian the amplification bound uses equals CasADi's AD Hessian of the
+    whole J, from the test states (the first one's plans deep inside a potential) and plans."""
+    ctrl = build_controller("pmp", resolve({"potential": potential}), robot)
+    full = _hessian_function(ctrl.cfg, ctrl.problem.C.tobytes())
+    rng = np.random.default_rng(7)
+    for x0, target in zip(STATES, TARGETS, strict=False):
+        xd = desired_velocity(x0, target, ctrl.cfg)
+        U = rng.normal(scale=2.0, size=(ctrl.cfg.N, 2))
+        want = np.array(full(x0, xd, U.ravel(order="F")))
+        got = hessian(ctrl, x0, xd, U)
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9 * np.abs(want).max())
+
+
 def test_backend_setting_is_validated():
     assert resolve()["backend"] == "numpy"
     with pytest.raises(ConfigError, match="backend"):

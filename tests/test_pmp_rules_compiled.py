@@ -33,7 +33,7 @@ import copy
 import numpy as np
 import pytest
 from conftest import STATES, TARGETS, shadowed_closed_loop
-from test_pmp_compiled import PLAN_RTOL, ROUNDING, _hessian_function
+from test_pmp_compiled import PLAN_RTOL, ROUNDING, hessian
 
 from mpc_bench.codegen import compiler_status
 from mpc_bench.controllers import build_controller
@@ -76,12 +76,11 @@ def amplification(ctrl, rule, x0, xd, warm) -> tuple[np.ndarray, float]:
 
     oracle = ProblemOracle(ctrl.problem, x0, xd)
     d = descend(rule, oracle, warm, ctrl.evaluations, observe)
-    hess = _hessian_function(ctrl.cfg, ctrl.problem.C.tobytes())
     A = 1.0
     for (U, g), (U_next, _) in zip(iterates, iterates[1:], strict=False):
         gg = float(np.vdot(g, g))
         alpha = float(np.vdot(U - U_next, g)) / gg if gg > 0 else 0.0
-        lam = np.linalg.eigvalsh(np.array(hess(x0, xd, U.ravel(order="F"))))
+        lam = np.linalg.eigvalsh(hessian(ctrl, x0, xd, U))
         factor = float(np.abs(1.0 - abs(alpha) * lam).max())
         A *= max(1.0, 3.0 * factor if rule.name == "nesterov" else factor)
     return d.U, A
