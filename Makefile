@@ -31,13 +31,9 @@ else
 endif
 	touch $(STAMP)
 
-# every core; loadgroup keeps the tests marked xdist_group on one worker (the instruction
-# gate's tests: one valgrind zygote, about 5 s to start, serves them all) and spreads the others
-# one by one, as the default "load" does
-XDIST := -n auto --dist loadgroup
 test: $(STAMP)
 	$(BYTECODE)
-	$(THREADS) $(BIN)/python -m pytest $(XDIST); s=$$?; \
+	$(THREADS) $(BIN)/python -m pytest -n auto; s=$$?; \
 	  if [ $$s -eq 5 ]; then echo "pytest collected no tests: failing" >&2; exit 1; fi; \
 	  test $$s -eq 0 || exit $$s
 	$(THREADS) $(BIN)/mpc-bench regress
@@ -45,7 +41,7 @@ test: $(STAMP)
 	$(THREADS) $(BIN)/mpc-bench regress --counter instructions
 
 test-fast: $(STAMP)
-	$(THREADS) $(BIN)/python -m pytest $(XDIST) -m "not slow"
+	$(THREADS) $(BIN)/python -m pytest -n auto -m "not slow"
 
 bench: $(STAMP)
 	$(BYTECODE)

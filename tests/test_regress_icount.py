@@ -22,9 +22,6 @@ from mpc_bench.jobs import regress_icount as ic
 
 _WHY = ic.unavailable()
 needs_valgrind = pytest.mark.skipif(_WHY is not None, reason=f"unavailable: {_WHY}")
-#: every test here on one xdist worker (``--dist loadgroup``): its valgrind zygote, started
-#: once per process (about 5 s), then serves them all
-pytestmark = pytest.mark.xdist_group("valgrind")
 
 
 def _key(**over) -> ic.CountKey:
