@@ -82,20 +82,29 @@ def _potential_hessian_function(cfg, C_bytes: bytes):
     return ca.Function("Hpot", [p], [H]).map(cfg.N)
 
 
+@functools.lru_cache(maxsize=4)
+def _hessian_parts(cfg) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+    """G_p and the constant diagonal blocks r I + q G_vᵀG_v (φ, θ) of ∇²J, for :func:`hessian`."""
+    N = cfg.N
+    G = condensing_matrix(N, cfg.dt)
+    Gp, Gv = G[:N], G[N:]
+    GvGv = Gv.T @ Gv
+    return Gp, tuple(q * GvGv + cfg.r * np.eye(N) for q in (cfg.q33, cfg.q44))
+
+
 def hessian(ctrl, x0, xd, U) -> np.ndarray:
     """∇²J w.r.t. vec(U) (column-major, 2N × 2N) on the controller's potential.
 
     J is quadratic in the inputs and velocities and U enters the positions linearly
     (P = p_0 + k dt v_0 + G_p U, V = v_0 + G_v U), so the Hessian is
-    R + q G_vᵀG_v per coordinate plus G_pᵀ diag(H_pot,k) G_p, where the 2 × 2 Hessians of the
+    r I + q G_vᵀG_v per coordinate plus G_pᵀ diag(H_pot,k) G_p, where the 2 × 2 Hessians of the
     potentials at the predicted points come from CasADi's AD (one mapped call).  Equal to the
     AD Hessian of the whole J to rounding (test_hessian_is_the_ad_hessian_of_j) at a fraction
     of its cost: that SX function took 0.9 ms a call, on every iterate of every replayed step.
     """
     cfg, pr = ctrl.cfg, ctrl.problem
     N = cfg.N
-    G = condensing_matrix(N, cfg.dt)
-    Gp, Gv = G[:N], G[N:]
+    Gp, diagonal = _hessian_parts(cfg)
     P = pr.forward(pr.free_response(x0), np.asarray(U, dtype=float))[:N]
     Hpot = np.array(_potential_hessian_function(cfg, pr.C.tobytes())(P.T)).reshape(2, N, 2)
     H = np.empty((2 * N, 2 * N))
@@ -103,7 +112,7 @@ def hessian(ctrl, x0, xd, U) -> np.ndarray:
         for b in range(2):
             block = Gp.T @ (Hpot[a, :, b][:, None] * Gp)
             if a == b:
-                block += pr._qv[a] * (Gv.T @ Gv) + pr._rdiag[a] * np.eye(N)
+                block += diagonal[a]
             H[a * N : (a + 1) * N, b * N : (b + 1) * N] = block
     return H
 
